@@ -1,0 +1,33 @@
+"""The one interface every estimator backend of the service implements."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """``x_hat[k|k]`` (2,) and its per-state standard deviation ``x_std`` (2,), raw units."""
+
+    k: int
+    x_hat: np.ndarray
+    x_std: np.ndarray
+
+
+class StreamingFilter(Protocol):
+    """A per-session streaming estimator: feed samples in order, read ``x_hat[k|k]``.
+
+    ``step`` takes the input ``u[k]`` (2,) and the measurement ``y[k]`` (1,) and returns the
+    estimate at k, a function of ``u[0..k]`` and ``y[0..k]`` only. ``reset`` forgets
+    everything (next step is k = 0). A step whose estimate is not finite raises
+    ``FloatingPointError`` and leaves the filter as it was before the call.
+    """
+
+    name: str
+
+    def step(self, u: np.ndarray, y: np.ndarray) -> Estimate: ...
+
+    def reset(self) -> None: ...
