@@ -7,6 +7,7 @@ import torch
 from filterpy.kalman import KalmanFilter
 
 from service import plant
+from service.filters import casadi_model
 from service.filters.ekf import EKF, AugmentedEKF
 from training.simulate import sample_instances, sample_prbs, simulate
 
@@ -212,3 +213,17 @@ def test_non_finite_result_raises_and_leaves_filter_unchanged(cls, engine):
 def test_bad_construction_raises(cls, kwargs, match):
     with pytest.raises(ValueError, match=match):
         cls(**kwargs)
+
+
+def test_jit_falls_back_to_the_interpreted_function_with_a_warning(monkeypatch):
+    f, A, B, H = linear_model(2, seed=0)
+    step_fn = casadi_model.ekf_step_function(f, H)
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    with pytest.warns(RuntimeWarning, match="jit compilation of 'ekf_step' failed"):
+        assert casadi_model.jit(step_fn) is step_fn
+    monkeypatch.delenv("CC")
+    compiled = casadi_model.jit(step_fn)
+    assert compiled is not step_fn
+    args = [np.ones(2), np.eye(2), np.ones(2), np.ones(1), np.zeros(0), np.eye(2), np.eye(1)]
+    for a, b in zip(compiled(*args), step_fn(*args), strict=True):
+        np.testing.assert_allclose(np.array(a), np.array(b), rtol=0, atol=1e-12)

@@ -15,6 +15,10 @@ session state).
 from __future__ import annotations
 
 import functools
+import os
+import shutil
+import subprocess
+import tempfile
 import warnings
 
 import casadi as ca
@@ -86,21 +90,32 @@ def ekf_step_function(f: ca.Function, H: np.ndarray) -> ca.Function:
 
 
 def jit(fun: ca.Function) -> ca.Function:
-    """``fun`` jit-compiled with the system C compiler; ``fun`` itself, with a warning, if
-    compilation fails (same results, about ten times slower)."""
-    opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+    """``fun`` compiled to C by CasADi's code generator and the system C compiler (``$CC``,
+    else ``cc``), loaded as an external Function; ``fun`` itself, with a warning, if
+    compilation fails (same results, about ten times slower).
+
+    The C file and the shared library live in a private temporary directory that is
+    removed once the library is loaded (Linux keeps a loaded library mapped), so nothing
+    is left in the working directory.
+    """
+    name = fun.name()
     try:
-        compiled = fun.expand() if fun.is_a("MXFunction") else fun
-        name, n_in, n_out = fun.name(), fun.n_in(), fun.n_out()
-        sym_in = [ca.SX.sym(fun.name_in(i), fun.sparsity_in(i)) for i in range(n_in)]
-        compiled = ca.Function(name + "_jit", sym_in, compiled.call(sym_in),
-                               fun.name_in(), fun.name_out(), opts)
-        compiled.call([ca.DM.zeros(fun.sparsity_in(i)) for i in range(n_in)])  # compiles now
-        assert compiled.n_out() == n_out
-        return compiled
+        compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+        if compiler is None:
+            raise RuntimeError("no C compiler found ($CC, cc, gcc)")
+        with tempfile.TemporaryDirectory(prefix="evap_casadi_jit_") as tmp:
+            gen = ca.CodeGenerator(name + ".c")
+            gen.add(fun)
+            c_file = gen.generate(tmp + os.sep)
+            so_file = os.path.join(tmp, name + ".so")
+            subprocess.run([compiler, "-O2", "-fPIC", "-shared", c_file, "-o", so_file],
+                           check=True, capture_output=True, timeout=120)
+            return ca.external(name, so_file)
     except Exception as exc:  # any compiler failure falls back to the interpreted Function
-        warnings.warn(f"CasADi jit compilation of {fun.name()!r} failed ({exc}); "
-                      "using the interpreted Function", RuntimeWarning, stacklevel=2)
+        detail = getattr(exc, "stderr", b"") or b""
+        warnings.warn(f"CasADi jit compilation of {name!r} failed ({exc} "
+                      f"{detail.decode(errors='replace')[:500]}); using the interpreted Function",
+                      RuntimeWarning, stacklevel=2)
         return fun
 
 
