@@ -1,0 +1,92 @@
+"""Write an experiment set (SPEC 4) of instances drawn from the class (SPEC 1).
+
+    python -m training.dataset --n 100 --T 500 --seed 1 --out test.npz
+
+The instances are drawn by :func:`training.simulate.sample_instances` with one generator
+``torch.Generator(device).manual_seed(seed)``, in consecutive chunks of ``--chunk``
+instances (each chunk one call, all calls sharing that generator). The set is therefore a
+function of ``(n, T, seed, chunk)`` (and the device's random stream); with ``n <= chunk``
+it is exactly ``sample_instances(n, T, torch.Generator().manual_seed(seed))``.
+Prints a one-line JSON summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import torch
+from tqdm import tqdm
+
+from service import plant
+from training.io import save_experiments
+from training.simulate import sample_instances
+
+DEFAULT_CHUNK = 1000  # instances per simulator call: large batches are cheap per instance
+
+
+def make_set(n: int, T: int, seed: int, chunk: int = DEFAULT_CHUNK, device: str = "cpu",
+             progress: bool = True) -> tuple[dict, int]:
+    """Draw ``n`` instances of length ``T``; return (float64 CPU tensors, n_rejected)."""
+    if n < 1 or T < 1 or chunk < 1:
+        raise ValueError(f"n, T and chunk must be >= 1, got n={n}, T={T}, chunk={chunk}")
+    gen = torch.Generator(device=device).manual_seed(seed)
+    parts: dict[str, list[torch.Tensor]] = {}
+    n_rejected = 0
+    with tqdm(total=n, unit="inst", desc="instances", disable=not progress or n <= chunk,
+              file=sys.stderr) as bar:
+        for start in range(0, n, chunk):
+            m = min(chunk, n - start)
+            got = sample_instances(m, T, gen, device=device)
+            n_rejected += got.pop("n_rejected")
+            for key, val in got.items():
+                parts.setdefault(key, []).append(val.cpu())
+            bar.update(m)
+    return {key: torch.cat(vals) for key, vals in parts.items()}, n_rejected
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        prog="python -m training.dataset",
+        description="Draw N instances of the evaporation-process class (random parameters, "
+                    "initial state, PRBS input and noise; instances leaving the physical "
+                    "range are redrawn) and write them as an experiment set (.npz, SPEC 4: "
+                    "u, y, x, x_noiseless, params, param_names, Ts).")
+    parser.add_argument("--n", type=int, required=True, help="number of instances (N)")
+    parser.add_argument("--T", type=int, default=500,
+                        help="samples per instance, k = 0..T-1 (default 500, Ts = 1 s)")
+    parser.add_argument("--seed", type=int, required=True,
+                        help="seed of the torch.Generator that draws everything; use a seed "
+                             "distinct from training for test sets")
+    parser.add_argument("--out", required=True, help="output file (.npz), overwritten")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device that simulates (default cpu; e.g. cuda). The "
+                             "random stream, hence the set, differs between devices")
+    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
+                        help=f"instances per simulator call (default {DEFAULT_CHUNK}); part of "
+                             "what determines the set, keep it fixed to reproduce one")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+
+    t0 = time.perf_counter()
+    try:
+        sets, n_rejected = make_set(args.n, args.T, args.seed, args.chunk, args.device,
+                                    progress=not args.quiet)
+    except ValueError as e:
+        parser.error(str(e))
+    save_experiments(args.out, {**sets, "Ts": plant.TS})
+    summary = {
+        "out": args.out, "n": args.n, "T": args.T, "seed": args.seed, "chunk": args.chunk,
+        "device": args.device, "n_rejected": n_rejected,
+        # rejected among the candidates drawn (the accepted surplus of a last round not counted)
+        "rejected_fraction": round(n_rejected / (args.n + n_rejected), 4),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
