@@ -1,0 +1,71 @@
+"""``service.app:app``: the FastAPI app; its lifespan owns every resource.
+
+Startup, in order: settings (``EVAP_*`` environment variables), metrics, backends (EKFs,
+and the meta-filter model if the file loads), the session store and its micro-batchers,
+the Zenoh bridge, the idle-eviction task. Shutdown closes them in reverse order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from fastapi import FastAPI
+
+from service.backends import Backends
+from service.errors import install_handlers
+from service.metrics import Metrics
+from service.routers import health, sessions
+from service.sessions import SessionStore
+from service.settings import Settings
+from service.zenoh_bridge import ZenohBridge
+
+log = logging.getLogger("evap.app")
+
+
+async def _evict_forever(store: SessionStore, period_s: float) -> None:
+    while True:
+        await asyncio.sleep(period_s)
+        store.evict_idle()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app; ``settings`` overrides the environment (tests), read at startup otherwise."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        s = settings or Settings()
+        loop = asyncio.get_running_loop()
+        metrics = Metrics()
+        backends = Backends(s, metrics)
+        await backends.start(loop)
+        bridge = ZenohBridge(s, metrics) if s.zenoh else None
+        store = SessionStore(s, backends, metrics,
+                             on_estimate=bridge.publish_estimate if bridge else None)
+        store.start()
+        if bridge is not None:
+            await bridge.start(store)
+        evictor = loop.create_task(_evict_forever(store, min(1.0, s.idle_timeout_s / 4)))
+        app.state.settings, app.state.metrics, app.state.backends = s, metrics, backends
+        app.state.store, app.state.bridge = store, bridge
+        try:
+            yield
+        finally:
+            evictor.cancel()
+            if bridge is not None:
+                await bridge.close()
+            await store.close()
+            await asyncio.to_thread(backends.shutdown)
+
+    app = FastAPI(title="evap-metafilter", lifespan=lifespan,
+                  description="In-context state estimation for the evaporation-process class: "
+                              "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
+    install_handlers(app)
+    app.include_router(sessions.router)
+    app.include_router(health.router)
+    return app
+
+
+app = create_app()

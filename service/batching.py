@@ -1,0 +1,214 @@
+"""The micro-batcher: samples of many sessions, stepped together, each session in order.
+
+Every request (an HTTP POST or a Zenoh message, one sample or a batch) becomes a :class:`Job`
+queued on its session, in arrival order, on the event loop. One batcher per backend runs
+*rounds*: it takes the sessions with queued samples (up to ``max_batch`` of them, longest
+waiting first), up to ``per_session`` samples of each, and steps them in the backend's worker
+thread as a sequence of ``step_many`` calls: call j steps the j-th taken sample of every
+session that has one, so each call holds at most one sample per session and each session's
+samples are applied one at a time in arrival order. For ``meta_filter`` one call is one
+batched model evaluation. Before a round the batcher waits until the oldest queued sample is
+``window_s`` old (or the round is full), so sessions whose samples arrive together share a call.
+
+A sample whose step fails (non-finite estimate) leaves its filter unchanged and fails its job;
+the job's later samples are not applied, other jobs go on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from service.errors import (
+    EvapError,
+    InternalError,
+    InvalidInputError,
+    NonFiniteEstimateError,
+    ShuttingDownError,
+)
+from service.filters.base import Estimate
+
+if TYPE_CHECKING:
+    from service.backends import Backend
+    from service.metrics import Metrics
+    from service.sessions import Session
+
+log = logging.getLogger("evap.batching")
+
+
+@dataclass(eq=False)
+class Job:
+    """The samples of one request, ``U`` (n, 2) and ``Y`` (n, 1); ``future`` resolves to the
+    n estimates, or to the :class:`EvapError` of the first sample that failed."""
+
+    session: Session
+    U: np.ndarray
+    Y: np.ndarray
+    transport: str
+    future: asyncio.Future
+    arrived: float = field(default_factory=time.monotonic)
+    taken: int = 0  # samples handed to a round so far
+    estimates: list[Estimate] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return len(self.U)
+
+    def fail(self, exc: EvapError) -> None:
+        if not self.future.done():
+            self.future.set_exception(exc)
+
+
+def _run_round(backend: Backend, lanes: list[tuple[Session, list[tuple[Job, int]]]]) -> list:
+    """Worker thread: step each lane's samples in order, one ``step_many`` per depth j.
+
+    Returns, per lane, ``[(job, i, Estimate | Exception), ...]``; after a failure the
+    remaining samples of the same job are skipped (not stepped).
+    """
+    out: list[list] = [[] for _ in lanes]
+    dead: set[int] = set()  # ids of jobs that failed in this round
+    for j in range(max(len(samples) for _, samples in lanes)):
+        idx = [i for i, (_, samples) in enumerate(lanes)
+               if j < len(samples) and id(samples[j][0]) not in dead]
+        if not idx:
+            break
+        picks = [lanes[i][1][j] for i in idx]
+        U = np.stack([job.U[n] for job, n in picks])  # (B, 2)
+        Y = np.stack([job.Y[n] for job, n in picks])  # (B, 1)
+        try:
+            results = backend.timed_step_many([lanes[i][0].filter for i in idx], U, Y)
+        except Exception as exc:  # a failed call as a whole: report it on every sample
+            log.exception("%s step_many failed", backend.name)
+            results = [exc] * len(idx)
+        for i, (job, n), r in zip(idx, picks, results, strict=True):
+            out[i].append((job, n, r))
+            if not isinstance(r, Estimate):
+                dead.add(id(job))
+    return out
+
+
+def _error_for(r: BaseException, job: Job, n: int, k: int) -> EvapError:
+    """The client-facing error of sample n of ``job`` that would have been sample k."""
+    where = f"sample {n} of the request" if job.n > 1 else "the sample"
+    applied = f"; samples 0..{n - 1} of it were applied" if n > 0 else ""
+    if isinstance(r, FloatingPointError):
+        return NonFiniteEstimateError(f"{where} (k={k}) gives a non-finite estimate and was not "
+                                 f"applied{applied}; the session is unchanged by it")
+    if isinstance(r, ValueError):
+        return InvalidInputError(f"{where} (k={k}): {r}{applied}")
+    if isinstance(r, EvapError):
+        return r
+    return InternalError(f"{where} (k={k}) failed: {type(r).__name__}: {r}{applied}")
+
+
+class MicroBatcher:
+    """Rounds of batched steps for the sessions of one backend (see the module docstring)."""
+
+    def __init__(self, backend: Backend, metrics: Metrics,
+                 on_estimate: Callable[[Session, Estimate], None] | None = None):
+        self.backend = backend
+        self.metrics = metrics
+        self.on_estimate = on_estimate
+        self._ready: dict[Session, float] = {}  # insertion-ordered: session -> oldest arrival
+        self._wake = asyncio.Event()
+        self._task: asyncio.Task | None = None
+        self._inflight: list = []  # the lanes of the round in the worker thread now
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._run(), name=self.backend.name)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+        for _, samples in self._inflight:  # their results will never be applied
+            for job, _ in samples:
+                job.fail(ShuttingDownError("the service shut down"))
+
+    def notify(self, session: Session) -> None:
+        """``session`` may have queued samples: schedule it (no-op until its filter is open)."""
+        if session.filter is None or session.closed or session.busy or not session.queue:
+            return
+        if session not in self._ready:
+            self._ready[session] = session.queue[0].arrived
+            self._wake.set()
+
+    def discard(self, session: Session) -> None:
+        self._ready.pop(session, None)
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        b = self.backend
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            while self._ready:
+                if b.window_s > 0 and len(self._ready) < b.max_batch:
+                    delay = next(iter(self._ready.values())) + b.window_s - time.monotonic()
+                    if delay > 0:  # let the sessions whose samples arrive together gather
+                        await asyncio.sleep(delay)
+                lanes = self._take()
+                if not lanes:
+                    continue
+                self._inflight = lanes
+                try:
+                    results = await loop.run_in_executor(b.executor, _run_round, b, lanes)
+                except Exception as exc:  # the loop must survive anything
+                    log.exception("%s round failed", b.name)
+                    results = [[(job, n, exc) for job, n in samples] for _, samples in lanes]
+                self._inflight = []
+                self._apply(lanes, results)
+
+    def _take(self) -> list[tuple[Session, list[tuple[Job, int]]]]:
+        lanes = []
+        for session in list(itertools.islice(self._ready, self.backend.max_batch)):
+            del self._ready[session]
+            samples: list[tuple[Job, int]] = []
+            for job in session.queue:
+                while job.taken < job.n and len(samples) < self.backend.per_session:
+                    samples.append((job, job.taken))
+                    job.taken += 1
+                if len(samples) >= self.backend.per_session:
+                    break
+            while session.queue and session.queue[0].taken == session.queue[0].n:
+                session.queue.popleft()
+            if samples:
+                session.busy = True
+                lanes.append((session, samples))
+        return lanes
+
+    def _apply(self, lanes, results) -> None:
+        """Event loop: commit the estimates to the sessions, resolve jobs, publish."""
+        counts: Counter[str] = Counter()
+        for (session, _), items in zip(lanes, results, strict=True):
+            session.busy = False
+            for job, n, r in items:
+                if job.future.done():
+                    continue
+                if session.closed:
+                    job.fail(session.closed_error())
+                    continue
+                if isinstance(r, Estimate):
+                    session.commit(r, job.U[n], job.Y[n])
+                    job.estimates.append(r)
+                    counts[job.transport] += 1
+                    if self.on_estimate is not None:
+                        self.on_estimate(session, r)
+                    if len(job.estimates) == job.n:
+                        job.future.set_result(job.estimates)
+                else:
+                    err = _error_for(r, job, n, session.k + 1)
+                    job.fail(err)
+                    if job in session.queue:  # its samples not taken yet are dropped
+                        session.queue.remove(job)
+            self.notify(session)
+        for transport, c in counts.items():
+            self.metrics.samples.labels(backend=self.backend.name, transport=transport).inc(c)

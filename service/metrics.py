@@ -1,0 +1,43 @@
+"""Prometheus metrics of one app instance (its own registry: no process-wide globals)."""
+
+from __future__ import annotations
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+STEP_BUCKETS = (1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512)
+
+
+class Metrics:
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        r = self.registry = CollectorRegistry()
+        self.samples = Counter("evap_samples", "samples applied", ["backend", "transport"],
+                               registry=r)
+        self.errors = Counter("evap_errors", "errors reported to clients", ["kind", "transport"],
+                              registry=r)
+        self.step_seconds = Histogram("evap_step_seconds",
+                                      "duration of one (batched) step call [s]", ["backend"],
+                                      buckets=STEP_BUCKETS, registry=r)
+        self.batch_size = Histogram("evap_batch_size", "sessions stepped in one call",
+                                    ["backend"], buckets=BATCH_BUCKETS, registry=r)
+        self.sessions = Gauge("evap_active_sessions", "open sessions", ["backend"], registry=r)
+        self.evicted = Counter("evap_sessions_evicted", "sessions evicted when idle", registry=r)
+        self.zenoh_received = Counter("evap_zenoh_received", "Zenoh sample messages received",
+                                      registry=r)
+        self.zenoh_dropped = Counter("evap_zenoh_dropped",
+                                     "Zenoh messages dropped (malformed, refused, failed)",
+                                     ["reason"], registry=r)
+        self.zenoh_published = Counter("evap_zenoh_published", "Zenoh messages published",
+                                       ["topic"], registry=r)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

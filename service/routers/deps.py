@@ -1,0 +1,34 @@
+"""``Annotated`` dependency aliases, so route signatures read as plain types."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from service.backends import Backends
+from service.metrics import Metrics
+from service.sessions import SessionStore
+from service.settings import Settings
+
+
+def _store(request: Request) -> SessionStore:
+    return request.app.state.store
+
+
+def _settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def _metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+def _backends(request: Request) -> Backends:
+    return request.app.state.backends
+
+
+StoreDep = Annotated[SessionStore, Depends(_store)]
+SettingsDep = Annotated[Settings, Depends(_settings)]
+MetricsDep = Annotated[Metrics, Depends(_metrics)]
+BackendsDep = Annotated[Backends, Depends(_backends)]

@@ -1,0 +1,36 @@
+"""``/healthz`` (the process answers), ``/readyz`` (model and Zenoh), ``/metrics``."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+
+from service.routers.deps import BackendsDep, MetricsDep, SettingsDep, StoreDep
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+async def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz")
+async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
+                 store: StoreDep) -> JSONResponse:
+    """200 when the model is loaded and Zenoh is up (if enabled), else 503; says why."""
+    bridge = request.app.state.bridge
+    zenoh = {"enabled": settings.zenoh, "up": bridge is not None and bridge.up,
+             "error": None if bridge is None else bridge.error}
+    model = {"loaded": backends.model_loaded, "path": str(settings.model),
+             "error": backends.model_error}
+    ready = backends.model_loaded and (not settings.zenoh or zenoh["up"])
+    body = {"ready": ready, "model": model, "zenoh": zenoh,
+            "backends": [b.name for b in backends.all()], "sessions": len(store)}
+    return JSONResponse(body, status_code=200 if ready else 503)
+
+
+@router.get("/metrics")
+async def metrics(m: MetricsDep) -> Response:
+    """Prometheus text format."""
+    return Response(m.render(), media_type=m.content_type)

@@ -1,0 +1,81 @@
+"""``/sessions``: create, list, read, delete a session; post one sample or a batch."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Body, Response
+from fastapi.responses import JSONResponse
+from pydantic import Discriminator, Tag
+
+from service.routers.deps import StoreDep
+from service.schemas import (
+    EstimateOut,
+    EstimatesOut,
+    Sample,
+    SampleBatch,
+    SessionCreate,
+    SessionInfo,
+    SessionList,
+    SessionOut,
+)
+from service.sessions import estimate_dict
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+_ERRORS = {404: {"description": "unknown session"}, 422: {"description": "invalid input"}}
+
+
+def _which(v: object) -> str:
+    return "batch" if isinstance(v, dict) and "samples" in v else "sample"
+
+
+SamplesBody = Annotated[
+    Annotated[Sample, Tag("sample")] | Annotated[SampleBatch, Tag("batch")],
+    Discriminator(_which),
+    Body(examples=[{"u": [191.713, 215.888], "y": [49.743]},
+                   {"samples": [{"u": [191.7, 215.9], "y": [49.7]},
+                                {"u": [211.7, 195.9], "y": [49.9]}]}]),
+]
+
+
+@router.post("", status_code=201, response_model=SessionOut,
+             responses={409: {"description": "id taken"}, 503: {"description": "full"}})
+async def create_session(store: StoreDep, body: SessionCreate | None = None) -> JSONResponse:
+    """Open a session on a backend (``meta_filter``, ``ekf``, ``ekf_augmented``)."""
+    body = body or SessionCreate()
+    s = await store.opened(store.create(body.backend, body.params, body.session_id))
+    return JSONResponse(s.describe(), status_code=201)
+
+
+@router.get("", response_model=SessionList)
+async def list_sessions(store: StoreDep) -> dict:
+    return {"sessions": store.ids()}
+
+
+@router.get("/{session_id}", response_model=SessionInfo, responses=_ERRORS)
+async def get_session(session_id: str, store: StoreDep) -> JSONResponse:
+    """Session info and its last estimate ``x_hat[k|k]`` with ``x_std``."""
+    return JSONResponse(store.get(session_id).info())
+
+
+@router.delete("/{session_id}", status_code=204, responses=_ERRORS)
+async def delete_session(session_id: str, store: StoreDep) -> Response:
+    store.delete(session_id)
+    return Response(status_code=204)
+
+
+@router.post("/{session_id}/samples", response_model=EstimateOut | EstimatesOut,
+             responses={**_ERRORS, 413: {"description": "batch too large"}})
+async def post_samples(session_id: str, body: SamplesBody, store: StoreDep) -> JSONResponse:
+    """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
+    ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied."""
+    samples = body.samples if isinstance(body, SampleBatch) else [body]
+    U = np.array([s.u for s in samples])  # (n, 2)
+    Y = np.array([s.y for s in samples])  # (n, 1)
+    job = store.submit(store.get(session_id), U, Y, "http")
+    estimates = await job.future
+    if isinstance(body, SampleBatch):
+        return JSONResponse({"estimates": [estimate_dict(e) for e in estimates]})
+    return JSONResponse(estimate_dict(estimates[0]))

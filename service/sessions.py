@@ -1,0 +1,261 @@
+"""The session store: every session's state, owned in one place.
+
+A session holds its backend and parameters, its filter (opened in the backend's worker
+thread), the FIFO of queued sample jobs, the sample counter ``k`` (index of the last applied
+sample, -1 before the first), the last estimate, a ring buffer of the last ``n_ctx`` samples,
+and its creation and last-seen times. Only the event loop touches a :class:`Session`; only the
+backend's single worker thread touches its filter. That single consumer of the per-session
+FIFO is the session's lock: its samples are applied one at a time, in arrival order, whichever
+transport brought them. Memory per session is bounded (``max_pending`` queued samples, the
+ring buffer, the filter's own bounded state); the number of sessions is bounded
+(``max_sessions``) and idle sessions are evicted after ``idle_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.backends import Backend, Backends
+from service.batching import Job, MicroBatcher
+from service.errors import (
+    BackloggedError,
+    BatchTooLargeError,
+    EvapError,
+    InternalError,
+    SessionExistsError,
+    ShuttingDownError,
+    TooManySessionsError,
+    UnknownSessionError,
+)
+from service.filters.base import Estimate
+from service.metrics import Metrics
+from service.settings import Settings
+
+log = logging.getLogger("evap.sessions")
+
+DEFAULT_WINDOW = 500  # ring-buffer length for backends without a context length
+
+
+class Ring:
+    """The last ``n`` samples ``(u1, u2, y)`` in a preallocated (n, 3) array."""
+
+    def __init__(self, n: int):
+        self._a = np.zeros((n, 3))
+        self._count = 0
+
+    def push(self, u: np.ndarray, y: np.ndarray) -> None:
+        row = self._a[self._count % len(self._a)]
+        row[:2], row[2] = u, y[0]
+        self._count += 1
+
+    def __len__(self) -> int:
+        return min(self._count, len(self._a))
+
+    def array(self) -> np.ndarray:
+        """(len, 3) copy, oldest first."""
+        n, i = len(self._a), self._count % len(self._a)
+        return self._a[:self._count].copy() if self._count < n else np.roll(self._a, -i, 0)
+
+
+@dataclass(eq=False)
+class Session:
+    id: str
+    backend: Backend
+    params: np.ndarray | None
+    window: Ring
+    created_at: float = field(default_factory=time.time)
+    last_seen_at: float = field(default_factory=time.time)
+    last_seen: float = field(default_factory=time.monotonic)
+    filter: Any = None  # set once opened in the backend's worker thread
+    k: int = -1
+    last: Estimate | None = None
+    queue: deque[Job] = field(default_factory=deque)
+    busy: bool = False  # samples of it are in a round right now
+    closed: str | None = None  # why it was closed, once closed
+    open_task: asyncio.Task | None = None
+
+    def commit(self, est: Estimate, u: np.ndarray, y: np.ndarray) -> None:
+        self.k, self.last = est.k, est
+        self.window.push(u, y)
+
+    @property
+    def pending(self) -> int:
+        return sum(job.n - job.taken for job in self.queue)
+
+    def closed_error(self) -> EvapError:
+        return UnknownSessionError(f"session {self.id!r} was {self.closed}")
+
+    def describe(self) -> dict:
+        out = {"session_id": self.id, "backend": self.backend.name,
+               "params": self.backend.params_dict(self.params), "k": self.k}
+        if self.backend.n_ctx is not None:
+            out["n_ctx"] = self.backend.n_ctx
+        return out
+
+    def info(self) -> dict:
+        return {**self.describe(), "created_at": self.created_at,
+                "last_seen_at": self.last_seen_at, "pending": self.pending,
+                "estimate": None if self.last is None else estimate_dict(self.last)}
+
+
+def estimate_dict(est: Estimate) -> dict:
+    return {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
+
+
+class SessionStore:
+    """Creation, lookup, sample submission, deletion and eviction of sessions."""
+
+    def __init__(self, settings: Settings, backends: Backends, metrics: Metrics,
+                 on_estimate: Callable[[Session, Estimate], None] | None = None):
+        self.settings = settings
+        self.backends = backends
+        self.metrics = metrics
+        self._sessions: dict[str, Session] = {}
+        self.batchers = {b.name: MicroBatcher(b, metrics, on_estimate)
+                         for b in backends.all()}
+        self._closing = False
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def ids(self) -> list[str]:
+        return list(self._sessions)
+
+    def start(self) -> None:
+        for b in self.batchers.values():
+            b.start()
+
+    # --- creation and lookup ------------------------------------------------------------
+    def create(self, backend: str | None = None, params: dict | None = None,
+               session_id: str | None = None) -> Session:
+        """Register a session now (so samples can queue on it) and open its filter in the
+        background; ``await store.opened(session)`` to know it is open."""
+        if self._closing:
+            raise ShuttingDownError("the service is shutting down")
+        b = self.backends.get(backend)
+        p = b.check_params(params)
+        sid = session_id or uuid.uuid4().hex
+        if sid in self._sessions:
+            raise SessionExistsError(f"session {sid!r} already exists")
+        if len(self._sessions) >= self.settings.max_sessions:
+            self.evict_idle()
+            if len(self._sessions) >= self.settings.max_sessions:
+                raise TooManySessionsError(f"{self.settings.max_sessions} sessions are open (the "
+                                      "maximum): delete one or wait for idle eviction")
+        s = Session(sid, b, p, Ring(b.n_ctx or DEFAULT_WINDOW))
+        self._sessions[sid] = s
+        self.metrics.sessions.labels(backend=b.name).inc()
+        s.open_task = asyncio.get_running_loop().create_task(self._open(s))
+        s.open_task.add_done_callback(_retrieve)
+        return s
+
+    async def opened(self, s: Session) -> Session:
+        """Wait until ``s``'s filter is open; raises the open error (the session is gone)."""
+        await asyncio.shield(s.open_task)
+        return s
+
+    async def _open(self, s: Session) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            f = await loop.run_in_executor(s.backend.executor, s.backend.open, s.params)
+        except Exception as exc:
+            err = exc if isinstance(exc, EvapError) else InternalError(
+                f"cannot open a {s.backend.name} filter: {type(exc).__name__}: {exc}")
+            self._remove(s, f"not opened: {err.detail}", err)
+            raise err from None
+        if s.closed:  # deleted while opening
+            loop.run_in_executor(s.backend.executor, s.backend.close, f)
+            raise s.closed_error()
+        s.filter = f
+        self.batchers[s.backend.name].notify(s)
+
+    def get(self, sid: str) -> Session:
+        try:
+            return self._sessions[sid]
+        except KeyError:
+            raise UnknownSessionError(f"no session {sid!r}") from None
+
+    def get_or_create(self, sid: str) -> Session:
+        """The session ``sid``, created with the default backend if unknown (Zenoh path)."""
+        s = self._sessions.get(sid)
+        return s if s is not None else self.create(session_id=sid)
+
+    # --- samples ------------------------------------------------------------------------
+    def submit(self, s: Session, U: np.ndarray, Y: np.ndarray, transport: str) -> Job:
+        """Queue samples ``U`` (n, 2), ``Y`` (n, 1) on ``s`` in arrival order; returns the job."""
+        if s.closed:
+            raise s.closed_error()
+        n = len(U)
+        if n > self.settings.max_batch_samples:
+            raise BatchTooLargeError(f"{n} samples in one request; at most "
+                                f"{self.settings.max_batch_samples} (EVAP_MAX_BATCH_SAMPLES)")
+        if s.pending + n > self.settings.max_pending:
+            raise BackloggedError(f"session {s.id!r} has {s.pending} samples queued; at most "
+                             f"{self.settings.max_pending} (EVAP_MAX_PENDING)")
+        job = Job(s, U, Y, transport, asyncio.get_running_loop().create_future())
+        s.queue.append(job)
+        s.last_seen, s.last_seen_at = job.arrived, time.time()
+        self.batchers[s.backend.name].notify(s)
+        return job
+
+    # --- deletion and eviction ----------------------------------------------------------
+    def delete(self, sid: str) -> None:
+        self._remove(self.get(sid), "deleted")
+
+    def _remove(self, s: Session, why: str, err: EvapError | None = None) -> None:
+        if s.closed:
+            return
+        s.closed = why
+        if self._sessions.get(s.id) is s:
+            del self._sessions[s.id]
+        self.metrics.sessions.labels(backend=s.backend.name).dec()
+        batcher = self.batchers.get(s.backend.name)
+        if batcher is not None:
+            batcher.discard(s)
+        err = err or s.closed_error()
+        while s.queue:
+            s.queue.popleft().fail(err)
+        if s.filter is not None:
+            f, s.filter = s.filter, None
+            fut = asyncio.get_running_loop().run_in_executor(s.backend.executor,
+                                                            s.backend.close, f)
+            fut.add_done_callback(_retrieve)
+
+    def evict_idle(self, now: float | None = None) -> int:
+        """Close the sessions without queued samples idle for ``idle_timeout_s``."""
+        now = time.monotonic() if now is None else now
+        idle = [s for s in self._sessions.values()
+                if now - s.last_seen > self.settings.idle_timeout_s and not s.queue
+                and not s.busy and s.filter is not None]
+        for s in idle:
+            self._remove(s, f"evicted after {self.settings.idle_timeout_s:g} s idle")
+        if idle:
+            self.metrics.evicted.inc(len(idle))
+            log.info("evicted %d idle sessions", len(idle))
+        return len(idle)
+
+    async def close(self) -> None:
+        """Shutdown: refuse new work, fail queued jobs, stop the batchers, close filters."""
+        self._closing = True
+        for b in self.batchers.values():
+            await b.stop()
+        for s in list(self._sessions.values()):
+            self._remove(s, "closed: the service shut down",
+                         ShuttingDownError("the service shut down"))
+
+
+def _retrieve(fut: asyncio.Future) -> None:
+    """Done-callback: consume a background future's exception (logged, never lost)."""
+    if not fut.cancelled() and fut.exception() is not None:
+        exc = fut.exception()
+        if not isinstance(exc, EvapError):
+            log.error("background task failed: %r", exc)

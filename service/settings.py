@@ -1,0 +1,64 @@
+"""Service configuration: ``EVAP_*`` environment variables (pydantic-settings).
+
+Constructed in the app's lifespan (never at import), so each app, and each test, reads the
+environment it was started with. Defaults touch loopback only: Zenoh in peer mode listening on
+``tcp/127.0.0.1:7447``, multicast scouting off, no outgoing connections.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# The shipped model, found next to the package (not relative to the working directory).
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "meta_filter.pt"
+
+BackendName = Literal["meta_filter", "ekf", "ekf_augmented"]
+
+
+def split_endpoints(value: str) -> list[str]:
+    """``"tcp/127.0.0.1:7447, tcp/127.0.0.1:7448"`` -> list of endpoints (empty string: none)."""
+    return [e.strip() for e in value.split(",") if e.strip()]
+
+
+class Settings(BaseSettings):
+    """All knobs of the service; each field ``name`` is read from ``EVAP_NAME``."""
+
+    model_config = SettingsConfigDict(env_prefix="EVAP_", extra="ignore")
+
+    model: Path = Field(DEFAULT_MODEL, description="TorchScript meta-filter model file")
+    default_backend: BackendName = Field(
+        "meta_filter", description="backend of sessions created without one (Zenoh auto-create)"
+    )
+    zenoh: bool = Field(True, description="run the Zenoh bridge (on/off)")
+    zenoh_mode: Literal["peer", "client"] = "peer"
+    zenoh_listen: str = Field("tcp/127.0.0.1:7447", description="comma-separated endpoints")
+    zenoh_connect: str = Field("", description="comma-separated endpoints (default: none)")
+    zenoh_multicast: bool = Field(False, description="multicast scouting (off unless set on)")
+    zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file for everything else")
+    max_sessions: int = Field(1024, ge=1, description="open sessions at most")
+    idle_timeout_s: float = Field(3600.0, gt=0, description="evict sessions idle this long [s]")
+    max_batch_samples: int = Field(1000, ge=1, description="samples in one POST at most")
+    max_pending: int = Field(10000, ge=1, description="queued samples per session at most")
+    microbatch_ms: float = Field(
+        2.0, ge=0, description="meta_filter: wait this long [ms] to gather sessions in one call"
+    )
+    max_microbatch: int = Field(256, ge=1, description="meta_filter: sessions in one call at most")
+    threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's)")
+    zenoh_queue: int = Field(65536, ge=1, description="pending Zenoh publications at most")
+
+    @field_validator("zenoh_mode", mode="before")
+    @classmethod
+    def _lower(cls, v: object) -> object:
+        return v.lower() if isinstance(v, str) else v
+
+    @property
+    def listen_endpoints(self) -> list[str]:
+        return split_endpoints(self.zenoh_listen)
+
+    @property
+    def connect_endpoints(self) -> list[str]:
+        return split_endpoints(self.zenoh_connect)

@@ -1,0 +1,186 @@
+"""The Zenoh side of the service: samples in on ``evap/*/samples``, estimates out.
+
+- Subscribes to ``evap/*/samples``; a payload is JSON ``{"u": [u1, u2], "y": [y]}`` (or
+  ``{"samples": [...]}``), parsed as strictly as the REST bodies. A sample for an unknown
+  session creates it with the default backend.
+- Publishes every estimate of every session (whichever transport brought the sample) on
+  ``evap/<session_id>/x_hat`` as JSON ``{session_id, k, x_hat, x_std, backend}``.
+- A malformed or refused message, or one whose estimate is not finite, is a counted drop
+  (``evap_zenoh_dropped_total{reason}``) and a JSON ``{session_id, error, detail}`` on
+  ``evap/<session_id>/error``; it never changes the session.
+
+The subscriber callback runs on a Zenoh thread: it copies the key and payload and hands them
+to the event loop with ``loop.call_soon_threadsafe``; it never blocks and never calls Zenoh.
+Publications go through a bounded queue to one publisher thread, so neither the event loop
+nor a Zenoh callback ever waits on the network.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import json
+import logging
+import queue
+import threading
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pydantic_core
+import zenoh
+from pydantic import ValidationError
+
+from service.errors import EvapError, InvalidInputError, MalformedJSONError, validation_message
+from service.filters.base import Estimate
+from service.schemas import Sample, SampleBatch
+from service.settings import Settings
+
+if TYPE_CHECKING:
+    from service.metrics import Metrics
+    from service.sessions import Session, SessionStore
+
+log = logging.getLogger("evap.zenoh")
+
+SAMPLES_KEY = "evap/*/samples"
+
+
+def build_config(settings: Settings) -> zenoh.Config:
+    """The Zenoh config: ``EVAP_ZENOH_CONFIG`` (if any) as the base, then mode, listen and
+    connect endpoints and multicast scouting from the settings, always (their defaults keep
+    everything on loopback, multicast off)."""
+    conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config \
+        else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    conf.insert_json5("listen/endpoints", json.dumps(settings.listen_endpoints))
+    conf.insert_json5("connect/endpoints", json.dumps(settings.connect_endpoints))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
+    return conf
+
+
+def parse_payload(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """A samples payload -> ``U`` (n, 2), ``Y`` (n, 1); :class:`EvapError` saying what is wrong."""
+    try:
+        obj = pydantic_core.from_json(data, allow_inf_nan=False)
+    except ValueError:
+        raise MalformedJSONError(
+            "payload is not valid JSON (NaN and Infinity are not JSON)") from None
+    try:
+        if isinstance(obj, dict) and "samples" in obj:
+            samples = SampleBatch.model_validate(obj).samples
+        else:
+            samples = [Sample.model_validate(obj)]
+    except ValidationError as exc:
+        raise InvalidInputError(validation_message(exc.errors())) from None
+    return np.array([s.u for s in samples]), np.array([s.y for s in samples])
+
+
+class ZenohBridge:
+    """One Zenoh session of the service: the subscriber, the publisher thread."""
+
+    def __init__(self, settings: Settings, metrics: Metrics):
+        self.settings = settings
+        self.metrics = metrics
+        self.session: zenoh.Session | None = None
+        self.error: str | None = "not started"
+        self._queue: queue.Queue = queue.Queue(maxsize=settings.zenoh_queue)
+        self._thread: threading.Thread | None = None
+        self._sub = None
+        self._store: SessionStore | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    @property
+    def up(self) -> bool:
+        return self.session is not None and self.error is None
+
+    async def start(self, store: SessionStore) -> None:
+        """Open the Zenoh session and subscribe; on failure log it and stay down (HTTP runs)."""
+        self._store, self._loop = store, asyncio.get_running_loop()
+        try:
+            self.session = await asyncio.to_thread(zenoh.open, build_config(self.settings))
+        except Exception as exc:  # e.g. the listen port is taken: say so in /readyz
+            self.error = f"cannot open Zenoh session: {exc}"
+            log.error("%s", self.error)
+            return
+        self._thread = threading.Thread(target=self._publish_loop, name="evap-zenoh-pub",
+                                        daemon=True)
+        self._thread.start()
+        self._sub = self.session.declare_subscriber(SAMPLES_KEY, self._on_sample)
+        self.error = None
+        log.info("Zenoh %s listening on %s, connecting to %s, multicast %s",
+                 self.settings.zenoh_mode, self.settings.listen_endpoints,
+                 self.settings.connect_endpoints, self.settings.zenoh_multicast)
+
+    async def close(self) -> None:
+        """Undeclare the subscriber, flush the publisher thread, close the session."""
+        if self.session is None:
+            return
+        if self._sub is not None:
+            await asyncio.to_thread(self._sub.undeclare)
+        self._queue.put(None)  # blocking put: the sentinel must get in even when full
+        await asyncio.to_thread(self._thread.join)
+        await asyncio.to_thread(self.session.close)
+        self.session, self.error = None, "closed"
+
+    # --- Zenoh thread -------------------------------------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # RuntimeError: the loop is closed, the service is shutting down.
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._handle, str(sample.key_expr),
+                                            sample.payload.to_bytes())
+
+    # --- event loop ---------------------------------------------------------------------
+    def _handle(self, key: str, payload: bytes) -> None:
+        self.metrics.zenoh_received.inc()
+        sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk
+        try:
+            U, Y = parse_payload(payload)
+            s = self._store.get_or_create(sid)
+            job = self._store.submit(s, U, Y, "zenoh")
+        except EvapError as err:
+            self._drop(sid, err)
+            return
+        job.future.add_done_callback(functools.partial(self._job_done, sid))
+
+    def _job_done(self, sid: str, fut: asyncio.Future) -> None:
+        exc = fut.exception()
+        if exc is not None:
+            self._drop(sid, exc if isinstance(exc, EvapError) else EvapError(str(exc)))
+
+    def _drop(self, sid: str, err: EvapError) -> None:
+        self.metrics.zenoh_dropped.labels(reason=err.kind).inc()
+        self.metrics.errors.labels(kind=err.kind, transport="zenoh").inc()
+        self._enqueue(f"evap/{sid}/error", {"session_id": sid, "error": err.kind,
+                                            "detail": err.detail})
+
+    def publish_estimate(self, s: Session, est: Estimate) -> None:
+        """Event loop: queue ``est`` of ``s`` for ``evap/<id>/x_hat``."""
+        self._enqueue(f"evap/{s.id}/x_hat", (s.id, est, s.backend.name))
+
+    def _enqueue(self, key: str, body) -> None:
+        if self.session is None:
+            return
+        try:
+            self._queue.put_nowait((key, body))
+        except queue.Full:  # bounded: a stalled network never grows the service's memory
+            self.metrics.zenoh_dropped.labels(reason="publish_queue_full").inc()
+
+    # --- publisher thread ---------------------------------------------------------------
+    def _publish_loop(self) -> None:
+        published = self.metrics.zenoh_published
+        x_hat, error = published.labels(topic="x_hat"), published.labels(topic="error")
+        while (item := self._queue.get()) is not None:
+            key, body = item
+            try:
+                if isinstance(body, tuple):
+                    sid, est, backend = body
+                    payload = json.dumps({"session_id": sid, "k": est.k,
+                                          "x_hat": est.x_hat.tolist(),
+                                          "x_std": est.x_std.tolist(), "backend": backend})
+                    self.session.put(key, payload)
+                    x_hat.inc()
+                else:
+                    self.session.put(key, json.dumps(body))
+                    error.inc()
+            except Exception:  # one bad publication must not stop the thread
+                log.exception("cannot publish on %s", key)
