@@ -1,0 +1,245 @@
+"""The meta-filter backend: a TorchScript model streamed with a shared, re-anchored KV cache.
+
+Window scheme (exact, documented in the model's ``meta.json``): stream sample k is
+estimated from the samples of the current *window*, which starts at an anchor ``a``:
+
+* while ``k < n_ctx`` the anchor is 0: the window is samples 0..k, as in the paper;
+* when the window would exceed ``n_ctx`` samples, the anchor moves to ``k - n_ctx/2 + 1``:
+  the latest ``n_ctx/2`` samples (the new one included) are re-encoded in one pass at
+  positions 0..n_ctx/2-1 and streaming goes on one cached sample at a time.
+
+So after the first ``n_ctx`` samples the window holds between ``n_ctx/2`` and ``n_ctx`` of
+the latest samples, and each estimate equals the model's ``forward`` on exactly that window
+(tested to 1e-5). The paper's reference, a full recompute on the last ``n_ctx`` samples at
+every step, is :class:`FullWindowMetaFilter`.
+
+All streams share one cache tensor (one slot per stream), so :meth:`MetaFilterEngine.step_many`
+advances many streams, of different lengths, in one batched model call. The engine is not
+thread-safe: call it from one thread.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from service.filters.base import Estimate
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "meta_filter.pt"
+
+
+class CapacityError(RuntimeError):
+    """Every cache slot is taken: close a stream first or raise ``max_streams``."""
+
+
+@dataclass(eq=False)
+class MetaStream:
+    """One stream's state: its cache slot, the latest n_ctx raw samples and counters."""
+
+    slot: int
+    history: np.ndarray  # (n_ctx, 3) ring buffer of raw (u1, u2, y)
+    n_seen: int = 0  # samples consumed so far (the next one is k = n_seen)
+    pos: int = 0  # samples in the current window, i.e. cache positions in use
+    open: bool = field(default=True)
+
+    def recent(self, m: int) -> np.ndarray:
+        """The latest m samples (m <= min(n_seen, n_ctx)), oldest first: (m, 3)."""
+        n_ctx = len(self.history)
+        idx = (np.arange(self.n_seen - m, self.n_seen)) % n_ctx
+        return self.history[idx]
+
+
+def _check_sample(u, y) -> np.ndarray:
+    """(u (2,), y (1,)) -> raw token (3,) float64, or ValueError saying what is wrong."""
+    u = np.asarray(u, dtype=np.float64).reshape(-1)
+    y = np.asarray(y, dtype=np.float64).reshape(-1)
+    if u.shape != (2,) or y.shape != (1,):
+        raise ValueError(f"expected u of length 2 and y of length 1, got {u.size} and {y.size}")
+    w = np.concatenate([u, y])
+    if not np.isfinite(w).all():
+        raise ValueError("u and y must be finite numbers")
+    return w
+
+
+class MetaFilterEngine:
+    """Owns the TorchScript model and the KV cache of every meta-filter stream."""
+
+    def __init__(self, model_path: str | os.PathLike = DEFAULT_MODEL, max_streams: int = 256,
+                 threads: int | None = None):
+        if threads:
+            torch.set_num_threads(threads)
+        extra = {"meta.json": ""}
+        self.model = torch.jit.load(str(model_path), map_location="cpu", _extra_files=extra)
+        self.model.eval()
+        self.meta: dict = json.loads(extra["meta.json"])
+        self.model_path = str(model_path)
+        self.n_ctx: int = int(self.meta["n_ctx"])
+        self.half = self.n_ctx // 2
+        self.max_streams = max_streams
+        self._capacity = 0
+        with torch.inference_mode():
+            self.cache = self.model.new_cache(0)
+        self._free: list[int] = []
+        self._grow(min(8, max_streams))
+
+    @property
+    def n_open(self) -> int:
+        return self._capacity - len(self._free)
+
+    def _grow(self, capacity: int) -> None:
+        """Enlarge the cache to ``capacity`` slots (doubling, so amortised O(1) per stream)."""
+        with torch.inference_mode():
+            extra = self.model.new_cache(capacity - self._capacity)
+            self.cache = torch.cat([self.cache, extra], dim=2)
+        self._free.extend(range(capacity - 1, self._capacity - 1, -1))
+        self._capacity = capacity
+
+    def open(self) -> MetaStream:
+        if not self._free:
+            if self._capacity >= self.max_streams:
+                raise CapacityError(f"all {self.max_streams} meta-filter streams are in use")
+            self._grow(min(self.max_streams, max(1, 2 * self._capacity)))
+        slot = self._free.pop()
+        return MetaStream(slot=slot, history=np.zeros((self.n_ctx, 3)))
+
+    def close(self, stream: MetaStream) -> None:
+        if stream.open:
+            stream.open = False
+            self._free.append(stream.slot)
+
+    @staticmethod
+    def reset(stream: MetaStream) -> None:
+        stream.n_seen = stream.pos = 0
+
+    def step_many(self, streams: list[MetaStream], u: np.ndarray, y: np.ndarray) -> list:
+        """Advance each stream by one sample in one batched call.
+
+        u (B, 2), y (B, 1); streams distinct and open. Result i is the stream's
+        :class:`Estimate`, or the exception for that stream (``ValueError`` for a bad sample,
+        ``FloatingPointError`` for a non-finite estimate); a stream with an exception is left
+        exactly as it was.
+        """
+        if len({id(s) for s in streams}) != len(streams):
+            raise ValueError("step_many takes each stream at most once per call")
+        results: list = [None] * len(streams)
+        tokens = np.zeros((len(streams), 3))
+        extend, refill = [], []
+        for i, (s, ui, yi) in enumerate(zip(streams, u, y, strict=True)):
+            if not s.open:
+                results[i] = ValueError("stream is closed")
+                continue
+            try:
+                tokens[i] = _check_sample(ui, yi)
+            except ValueError as e:
+                results[i] = e
+                continue
+            (refill if s.pos == self.n_ctx else extend).append(i)
+        with torch.inference_mode():
+            if extend:
+                w = torch.from_numpy(tokens[extend]).float()
+                slots = torch.tensor([streams[i].slot for i in extend])
+                pos = torch.tensor([streams[i].pos for i in extend])
+                mean, std = self.model.step(w, self.cache, slots, pos)
+                self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
+            if refill:
+                # Re-anchor: the latest half window (previous samples + the new one) at 0..h-1.
+                w = np.stack([np.vstack([streams[i].recent(self.half - 1), tokens[i]])
+                              for i in refill])
+                slots = torch.tensor([streams[i].slot for i in refill])
+                mean, std = self.model.prefill(torch.from_numpy(w).float(), self.cache, slots)
+                self._commit(streams, refill, tokens, mean[:, -1], std[:, -1], results,
+                             new_pos=self.half)
+        return results
+
+    def _commit(self, streams, rows, tokens, mean, std, results, new_pos) -> None:
+        mean, std = mean.double().numpy(), std.double().numpy()
+        for j, i in enumerate(rows):
+            s = streams[i]
+            if not (np.isfinite(mean[j]).all() and np.isfinite(std[j]).all()):
+                # Not committed: pos and history stay, so the slot data written is never read.
+                results[i] = FloatingPointError(f"non-finite estimate at k={s.n_seen}")
+                continue
+            s.history[s.n_seen % self.n_ctx] = tokens[i]
+            s.pos = new_pos if new_pos is not None else s.pos + 1
+            results[i] = Estimate(k=s.n_seen, x_hat=mean[j].copy(), x_std=std[j].copy())
+            s.n_seen += 1
+
+    def window_of(self, stream: MetaStream) -> np.ndarray:
+        """The raw samples of the stream's current window, oldest first: (pos, 3)."""
+        return stream.recent(stream.pos)
+
+    def forward(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model on whole windows w (B, T, 3) raw, T <= n_ctx -> x_hat, x_std (B, T, 2)."""
+        with torch.inference_mode():
+            mean, std = self.model(torch.from_numpy(np.asarray(w, dtype=np.float64)).float())
+        return mean.double().numpy(), std.double().numpy()
+
+
+def load_meta_filter(path: str | os.PathLike = DEFAULT_MODEL, **kwargs) -> MetaFilterEngine:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"meta-filter model not found: {path} (train one with "
+                                "`python -m training.train` or set EVAP_MODEL)")
+    return MetaFilterEngine(path, **kwargs)
+
+
+class MetaFilter:
+    """One stream of an engine as a StreamingFilter (the service's and evaluation's path)."""
+
+    name = "meta_filter"
+
+    def __init__(self, engine: MetaFilterEngine):
+        self.engine = engine
+        self.stream = engine.open()
+
+    def step(self, u, y) -> Estimate:
+        result = self.engine.step_many([self.stream], np.reshape(u, (1, -1)),
+                                       np.reshape(y, (1, -1)))[0]
+        if isinstance(result, Exception):
+            raise result
+        return result
+
+    def reset(self) -> None:
+        self.engine.reset(self.stream)
+
+    def close(self) -> None:
+        self.engine.close(self.stream)
+
+
+class FullWindowMetaFilter:
+    """The paper's deployment (Remark 1): at every k, ``forward`` on samples
+    ``max(0, k - n_ctx + 1)..k``. Exact but O(n_ctx) work per sample: the reference."""
+
+    name = "meta_filter_full_window"
+
+    def __init__(self, engine: MetaFilterEngine):
+        self.engine = engine
+        self.reset()
+
+    def reset(self) -> None:
+        self.buf = np.zeros((2 * self.engine.n_ctx, 3))  # amortised sliding buffer
+        self.n = 0  # samples in buf
+        self.k = 0
+
+    def step(self, u, y) -> Estimate:
+        w = _check_sample(u, y)
+        if self.n == len(self.buf):
+            keep = self.engine.n_ctx - 1
+            self.buf[:keep] = self.buf[self.n - keep:self.n]
+            self.n = keep
+        self.buf[self.n] = w
+        window = self.buf[max(0, self.n + 1 - self.engine.n_ctx):self.n + 1]
+        mean, std = self.engine.forward(window[None])
+        if not (np.isfinite(mean[0, -1]).all() and np.isfinite(std[0, -1]).all()):
+            raise FloatingPointError(f"non-finite estimate at k={self.k}")
+        self.n += 1
+        self.k += 1
+        return Estimate(k=self.k - 1, x_hat=mean[0, -1], x_std=std[0, -1])
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,138 @@
+"""The exported meta-filter and its streaming path against the full-window forward."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from service.filters.meta import (
+    CapacityError,
+    FullWindowMetaFilter,
+    MetaFilter,
+    MetaFilterEngine,
+)
+from training.export import export_untrained
+from training.simulate import sample_instances
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    return export_untrained(tmp_path_factory.mktemp("m") / "tiny.pt", preset="tiny", seed=3)
+
+
+@pytest.fixture(scope="module")
+def streams():
+    """Raw (u1, u2, y) streams of 4 instances x 300 samples: several re-anchorings at n_ctx=64."""
+    d = sample_instances(4, 300, torch.Generator().manual_seed(11))
+    return torch.cat([d["u"], d["y"]], dim=-1).numpy()
+
+
+def anchors(T: int, n_ctx: int) -> list[int]:
+    """The documented window rule, written independently of the engine: the window start a(k)."""
+    a, out = 0, []
+    for k in range(T):
+        if k - a + 1 > n_ctx:
+            a = k - n_ctx // 2 + 1
+        out.append(a)
+    return out
+
+
+def test_exported_model_loads_with_torch_alone(model_path):
+    code = (
+        "import json, torch, sys; e={'meta.json': ''};"
+        f"m=torch.jit.load({str(model_path)!r}, _extra_files=e); meta=json.loads(e['meta.json']);"
+        "x, s = m(torch.zeros(2, 5, 3) + torch.tensor([191.7, 215.9, 49.7]));"
+        "print(json.dumps({'shape': list(x.shape), 'sshape': list(s.shape), 'n_ctx': meta['n_ctx'],"
+        " 'pos': bool((s > 0).all()), 'keys': sorted(meta)}))"
+    )
+    # A fresh interpreter that never imports the project.
+    out = subprocess.run([sys.executable, "-I", "-c", code], capture_output=True, text=True,
+                         check=True, cwd="/")
+    got = json.loads(out.stdout)
+    assert got["shape"] == [2, 5, 2] and got["sshape"] == [2, 5, 2] and got["pos"]
+    assert got["n_ctx"] == 64
+    assert {"config", "normalisation", "state_names", "window_scheme"} <= set(got["keys"])
+
+
+def test_streaming_equals_forward_on_its_window_across_refills(model_path, streams):
+    engine = MetaFilterEngine(model_path)
+    n_ctx, w = engine.n_ctx, streams[0]
+    f = MetaFilter(engine)
+    a = anchors(len(w), n_ctx)
+    assert len(set(a)) > 4  # the stream crosses several re-anchorings
+    for k in range(len(w)):
+        est = f.step(w[k, :2], w[k, 2:])
+        ref_mean, ref_std = engine.forward(w[None, a[k]:k + 1])
+        assert est.k == k
+        np.testing.assert_allclose(est.x_hat, ref_mean[0, -1], atol=1e-5, rtol=0)
+        np.testing.assert_allclose(est.x_std, ref_std[0, -1], atol=1e-5, rtol=1e-5)
+
+
+def test_batched_streams_of_different_lengths_equal_each_alone(model_path, streams):
+    engine = MetaFilterEngine(model_path)
+    alone = []
+    for w in streams:
+        f = MetaFilter(engine)
+        alone.append(np.array([f.step(s[:2], s[2:]).x_hat for s in w]))
+        f.close()
+    # Start stream i at global tick 37*i, so lengths (and refill times) differ within a batch.
+    offsets = [37 * i for i in range(len(streams))]
+    ss = [engine.open() for _ in streams]
+    got = [[] for _ in streams]
+    for tick in range(len(streams[0]) + max(offsets)):
+        rows = [i for i, o in enumerate(offsets) if 0 <= tick - o < len(streams[i])]
+        w = np.stack([streams[i][tick - offsets[i]] for i in rows])
+        res = engine.step_many([ss[i] for i in rows], w[:, :2], w[:, 2:])
+        for i, r in zip(rows, res, strict=True):
+            got[i].append(r.x_hat)
+    for i in range(len(streams)):
+        np.testing.assert_allclose(np.array(got[i]), alone[i], atol=1e-5, rtol=0)
+
+
+def test_full_window_reference_is_the_papers_sliding_window(model_path, streams):
+    engine = MetaFilterEngine(model_path)
+    n_ctx, w = engine.n_ctx, streams[1][:150]
+    full, stream = FullWindowMetaFilter(engine), MetaFilter(engine)
+    for k in range(len(w)):
+        e_full = full.step(w[k, :2], w[k, 2:])
+        e_stream = stream.step(w[k, :2], w[k, 2:])
+        ref, _ = engine.forward(w[None, max(0, k - n_ctx + 1):k + 1])
+        np.testing.assert_allclose(e_full.x_hat, ref[0, -1], atol=1e-6)
+        if k < n_ctx:  # both schemes read samples 0..k until the context is full
+            np.testing.assert_allclose(e_stream.x_hat, e_full.x_hat, atol=1e-5)
+
+
+@pytest.mark.parametrize("u, y", [
+    ([1.0], [2.0]), ([1.0, 2.0, 3.0], [2.0]), ([1.0, float("nan")], [2.0]),
+    ([1.0, 2.0], [float("inf")]), ([1.0, 2.0], [1.0, 2.0]),
+])
+def test_bad_sample_is_rejected_and_changes_nothing(model_path, streams, u, y):
+    engine = MetaFilterEngine(model_path)
+    f = MetaFilter(engine)
+    w = streams[2]
+    for k in range(10):
+        f.step(w[k, :2], w[k, 2:])
+    n_seen, pos, hist = f.stream.n_seen, f.stream.pos, f.stream.history.copy()
+    with pytest.raises(ValueError):
+        f.step(u, y)
+    assert (f.stream.n_seen, f.stream.pos) == (n_seen, pos)
+    np.testing.assert_array_equal(f.stream.history, hist)
+    # and the stream goes on exactly as if the bad sample never came
+    fresh = MetaFilter(engine)
+    for k in range(11):
+        ref = fresh.step(w[k, :2], w[k, 2:])
+    np.testing.assert_allclose(f.step(w[10, :2], w[10, 2:]).x_hat, ref.x_hat, atol=1e-6)
+
+
+def test_capacity_is_bounded_and_slots_are_reused(model_path):
+    engine = MetaFilterEngine(model_path, max_streams=3)
+    s = [engine.open() for _ in range(3)]
+    with pytest.raises(CapacityError):
+        engine.open()
+    engine.close(s[1])
+    again = engine.open()
+    assert again.slot == s[1].slot and engine.n_open == 3
+    assert engine.cache.shape[2] == 3  # memory bounded by max_streams

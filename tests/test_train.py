@@ -1,0 +1,76 @@
+"""Training: a tiny config learns, checkpoints resume exactly, the export carries its config."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from service.filters.meta import MetaFilterEngine
+from training.export import read_meta
+from training.model import MetaFilter, ModelConfig
+from training.train import TrainConfig, learning_rate, parse_args, train
+
+
+def tiny(tmp_path, **kw) -> TrainConfig:
+    base = dict(preset="tiny", iters=60, batch_size=8, lr=3e-3, warmup=5, val_size=16,
+                val_every=20, pool_size=32, threads=1, out=str(tmp_path / "run"),
+                export=str(tmp_path / "m.pt"), progress=False, ckpt_every=20)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_validation_loss_falls_and_export_is_usable(tmp_path):
+    summary = train(tiny(tmp_path))
+    hist = summary["history"]
+    assert hist[-1]["loss"] < hist[0]["loss"] - 0.02
+    meta = read_meta(tmp_path / "m.pt")
+    assert meta["config"] == dataclasses.asdict(ModelConfig(n_layer=2, n_head=2, d_model=16,
+                                                            n_ctx=64))
+    assert meta["training"]["iters"] == 60
+    # The y skip makes the untrained P2 estimate the measurement itself: check on the export.
+    engine = MetaFilterEngine(tmp_path / "m.pt")
+    assert engine.n_ctx == 64
+
+
+def test_resume_continues_where_it_stopped(tmp_path):
+    full = train(tiny(tmp_path / "a", iters=40, val_every=40))
+    train(tiny(tmp_path / "b", iters=40, val_every=40, stop_at=20))  # checkpoint at 20
+    resumed = train(tiny(tmp_path / "b", iters=40, val_every=40, resume=True))
+    assert resumed["iters"] == 40
+    assert resumed["history"][-1]["loss"] == pytest.approx(full["history"][-1]["loss"], rel=1e-4)
+
+
+def test_y_skip_starts_from_the_measurement():
+    """Zero-initialised state head: the P2 estimate is exactly y, the X2 estimate the mean."""
+    torch.manual_seed(0)
+    m = MetaFilter(ModelConfig(n_layer=1, n_head=1, d_model=8, n_ctx=16)).eval()
+    with torch.no_grad():
+        m.in_mean.copy_(torch.tensor([190.0, 215.0, 47.0]))
+        m.in_std.copy_(torch.tensor([20.0, 20.0, 15.0]))
+        m.x_mean.copy_(torch.tensor([27.0, 47.0]))
+        m.x_std.copy_(torch.tensor([16.0, 15.0]))
+        w = torch.tensor([[[190.0, 200.0, 51.0], [210.0, 230.0, 44.0]]])
+        x_hat, x_std = m(w)
+    np.testing.assert_allclose(x_hat[0, :, 1].numpy(), [51.0, 44.0], atol=1e-4)
+    np.testing.assert_allclose(x_hat[0, :, 0].numpy(), [27.0, 27.0], atol=1e-4)
+    assert (x_std > 0).all()
+
+
+def test_schedule_warms_up_then_decays_to_min_lr():
+    cfg = TrainConfig(lr=1e-3, min_lr=1e-5, warmup=10, iters=110)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-4)
+    assert learning_rate(cfg, 9) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 60) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert learning_rate(cfg, 110) == pytest.approx(1e-5)
+    # a wall-time budget that is used up anneals fully whatever the iteration
+    assert learning_rate(cfg, 20, time_frac=1.0) == pytest.approx(1e-5)
+
+
+def test_cli_types_are_checked():
+    cfg = parse_args(["--preset", "tiny", "--iters", "7", "--lr", "0.01", "--no-progress"])
+    assert (cfg.iters, cfg.lr, cfg.progress) == (7, 0.01, False)
+    with pytest.raises(SystemExit):
+        parse_args(["--iters", "seven"])
+    with pytest.raises(SystemExit):
+        parse_args(["--preset", "huge"])

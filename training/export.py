@@ -1,0 +1,96 @@
+"""TorchScript export of the meta-filter, with its metadata as JSON inside the file (SPEC 4).
+
+The exported file needs nothing but ``torch.jit.load``: methods ``forward(w)``,
+``new_cache(n)``, ``prefill(w, cache, slots)`` and ``step(w, cache, slots, pos)`` (see
+:mod:`training.model`), all on *raw* ``(u1, u2, y)`` samples, and ``meta.json`` with the
+configuration, normalisation constants, names, window scheme and training summary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from service import plant
+from training.model import PRESETS, MetaFilter, ModelConfig
+
+WINDOW_SCHEME = (
+    "re-anchored KV cache: samples 0..k while k < n_ctx; when the cache is full the last "
+    "n_ctx/2 samples are re-encoded at positions 0..n_ctx/2-1 and streaming continues, so the "
+    "window holds between n_ctx/2 and n_ctx of the latest samples"
+)
+
+
+def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None) -> dict:
+    return {
+        "format": "evap-metafilter/1",
+        "config": cfg.to_dict(),
+        "n_ctx": cfg.n_ctx,
+        "input_names": list(plant.INPUT_NAMES) + ["y_" + plant.OUTPUT_NAMES[0]],
+        "state_names": list(plant.STATE_NAMES),
+        "normalisation": {
+            "in_mean": model.in_mean.tolist(), "in_std": model.in_std.tolist(),
+            "x_mean": model.x_mean.tolist(), "x_std": model.x_std.tolist(),
+        },
+        "io": "forward(w: (B,T,3) raw u1,u2,y) -> (x_hat (B,T,2), x_std (B,T,2)) raw units",
+        "window_scheme": WINDOW_SCHEME,
+        "training": summary or {},
+    }
+
+
+def export(model: MetaFilter, cfg: ModelConfig, path: str | os.PathLike,
+           summary: dict | None = None) -> Path:
+    """Script ``model`` (on the CPU, eval mode) and write it atomically to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.to("cpu").eval()
+    scripted = torch.jit.script(model)
+    meta = json.dumps(build_meta(model, cfg, summary), indent=1)
+    with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
+        tmp = Path(f.name)
+    torch.jit.save(scripted, str(tmp), _extra_files={"meta.json": meta})
+    tmp.replace(path)
+    return path
+
+
+def export_untrained(path: str | os.PathLike, preset: str = "tiny", seed: int = 0) -> Path:
+    """An untrained model with the class's normalisation: for tests of the plumbing only."""
+    torch.manual_seed(seed)
+    cfg = PRESETS[preset]
+    model = MetaFilter(cfg)
+    set_normalisation(model, default_normalisation())
+    nn_init_head(model, seed)
+    return export(model, cfg, path, {"untrained": True, "seed": seed})
+
+
+def nn_init_head(model: MetaFilter, seed: int) -> None:
+    """Give the zero-initialised state head random weights, so outputs depend on the input."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        model.head.weight.copy_(torch.randn(model.head.weight.shape, generator=g) * 0.1)
+
+
+def default_normalisation() -> dict:
+    """Class-level constants: inputs around u_s scaled by the PRBS amplitude; the state by its
+    mean and spread over the class (measured on 512 x 1000 samples, seed 99, see
+    ``training.train.measure_normalisation``). y shares the scale of P2, which it measures."""
+    x_mean, x_std = [27.7, 47.5], [16.4, 15.2]
+    return {"in_mean": list(plant.U_S) + [x_mean[1]], "in_std": [20.0, 20.0, x_std[1]],
+            "x_mean": x_mean, "x_std": x_std}
+
+
+def set_normalisation(model: MetaFilter, norm: dict) -> None:
+    with torch.no_grad():
+        for key in ("in_mean", "in_std", "x_mean", "x_std"):
+            getattr(model, key).copy_(torch.tensor(norm[key], dtype=torch.float32))
+
+
+def read_meta(path: str | os.PathLike) -> dict:
+    """The metadata of an exported model, read with ``torch.jit.load`` alone."""
+    extra = {"meta.json": ""}
+    torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    return json.loads(extra["meta.json"])

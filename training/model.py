@@ -1,0 +1,246 @@
+"""The meta-filter: a GPT-2-style decoder that reads (u, y) and returns x_hat[k|k] (SPEC 3).
+
+Token k is the raw sample ``(u1[k], u2[k], y[k])``, normalised with constants stored in the
+model. A causal decoder (pre-LayerNorm blocks, GELU MLP, learned absolute positions) maps
+tokens 0..k to the estimate at k, so one pass over a window gives the filter's estimate at
+every position. Two heads sit on the final features:
+
+* the state head gives the normalised estimate. With ``y_skip`` the measured state is
+  estimated as ``y + correction`` (in normalised units y and P2 share one scale), so the
+  network starts from the measurement and only learns to denoise it;
+* the variance head gives a per-state log-variance. It reads *detached* features and is
+  trained by a Gaussian NLL on the detached error, so it cannot spoil the mean.
+
+Besides ``forward`` (a whole window), the exported module has an incremental path with an
+explicit KV cache shared by many streams: ``prefill`` encodes a window into cache slots
+and ``step`` appends one sample per stream (streams of different lengths in one call).
+The loss is kept out of the module so that it exports to TorchScript as it is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass
+class ModelConfig:
+    n_layer: int = 12
+    n_head: int = 4
+    d_model: int = 128
+    n_ctx: int = 500
+    n_u: int = 2
+    n_y: int = 1
+    n_x: int = 2
+    measured_state: int = 1  # index in x of the state that y measures (P2)
+    y_skip: bool = True  # estimate the measured state as y + learned correction
+    dropout: float = 0.0  # data is endless: no dropout by default
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),  # 12 layers, 4 heads, d = 128: about 2.4M parameters
+    "cpu": ModelConfig(n_layer=4, n_head=4, d_model=64),
+    "tiny": ModelConfig(n_layer=2, n_head=2, d_model=16, n_ctx=64),  # tests
+}
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        assert cfg.d_model % cfg.n_head == 0
+        self.n_head = cfg.n_head
+        self.d_head = cfg.d_model // cfg.n_head
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model)
+        self.dropout = cfg.dropout
+
+    def _heads(self, x: torch.Tensor):
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q = q.view(B, T, self.n_head, self.d_head).transpose(1, 2)  # (B, H, T, dh)
+        k = k.view(B, T, self.n_head, self.d_head).transpose(1, 2)
+        v = v.view(B, T, self.n_head, self.d_head).transpose(1, 2)
+        return q, k, v
+
+    def forward(self, x: torch.Tensor):
+        """x (B, T, d) -> (B, T, d), and this layer's keys and values (B, H, T, dh)."""
+        B, T, C = x.shape
+        q, k, v = self._heads(x)
+        p = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)
+        return self.proj(y.transpose(1, 2).reshape(B, T, C)), k, v
+
+    def step(self, x: torch.Tensor, k_cache: torch.Tensor, v_cache: torch.Tensor,
+             slots: torch.Tensor, pos: torch.Tensor, n_keys: int):
+        """One new token per stream.
+
+        x (B, 1, d); k_cache, v_cache (S, n_ctx, H, dh) for all streams (written in place at
+        ``[slots, pos]``); slots, pos (B,) long; n_keys = max(pos) + 1 keys are read.
+        """
+        B, _, C = x.shape
+        q, k, v = self._heads(x)  # (B, H, 1, dh)
+        k_cache[slots, pos] = k[:, :, 0]
+        v_cache[slots, pos] = v[:, :, 0]
+        keys = k_cache[slots, :n_keys].transpose(1, 2)  # (B, H, n_keys, dh)
+        values = v_cache[slots, :n_keys].transpose(1, 2)
+        att = (q @ keys.transpose(-2, -1)) * (1.0 / math.sqrt(self.d_head))  # (B, H, 1, n_keys)
+        future = torch.arange(n_keys, device=x.device)[None, :] > pos[:, None]  # (B, n_keys)
+        att = att.masked_fill(future[:, None, None, :], float("-inf")).softmax(dim=-1)
+        y = att @ values  # (B, H, 1, dh)
+        return self.proj(y.transpose(1, 2).reshape(B, 1, C))
+
+
+class MLP(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.fc = nn.Linear(cfg.d_model, 4 * cfg.d_model)
+        self.proj = nn.Linear(4 * cfg.d_model, cfg.d_model)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.proj(F.gelu(self.fc(x))))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.d_model)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.d_model)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x: torch.Tensor):
+        a, k, v = self.attn(self.ln_1(x))
+        x = x + a
+        return x + self.mlp(self.ln_2(x)), k, v
+
+    def step(self, x: torch.Tensor, k_cache: torch.Tensor, v_cache: torch.Tensor,
+             slots: torch.Tensor, pos: torch.Tensor, n_keys: int) -> torch.Tensor:
+        x = x + self.attn.step(self.ln_1(x), k_cache, v_cache, slots, pos, n_keys)
+        return x + self.mlp(self.ln_2(x))
+
+
+class MetaFilter(nn.Module):
+    """Raw windows in, raw estimates and standard deviations out.
+
+    Normalisation constants (buffers, set by the trainer before training): ``in_mean``,
+    ``in_std`` (3,) for ``(u1, u2, y)`` and ``x_mean``, ``x_std`` (2,) for the state.
+    With ``y_skip`` the trainer gives y the scale of the measured state.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.n_layer = cfg.n_layer
+        self.n_head = cfg.n_head
+        self.d_head = cfg.d_model // cfg.n_head
+        self.n_ctx = cfg.n_ctx
+        self.n_x = cfg.n_x
+        n_in = cfg.n_u + cfg.n_y
+        self.wte = nn.Linear(n_in, cfg.d_model)
+        self.wpe = nn.Embedding(cfg.n_ctx, cfg.d_model)
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
+        self.ln_f = nn.LayerNorm(cfg.d_model)
+        self.head = nn.Linear(cfg.d_model, cfg.n_x)
+        self.var_head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
+                                      nn.Linear(cfg.d_model, cfg.n_x))
+        self.register_buffer("in_mean", torch.zeros(n_in))
+        self.register_buffer("in_std", torch.ones(n_in))
+        self.register_buffer("x_mean", torch.zeros(cfg.n_x))
+        self.register_buffer("x_std", torch.ones(cfg.n_x))
+        skip = torch.zeros(cfg.n_x, n_in)  # maps the normalised y onto the measured state
+        if cfg.y_skip:
+            skip[cfg.measured_state, cfg.n_u] = 1.0
+        self.register_buffer("skip", skip)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for name, p in self.named_parameters():
+            if p.dim() >= 2:
+                std = 0.02 / math.sqrt(2 * self.n_layer) if name.endswith("proj.weight") else 0.02
+                nn.init.normal_(p, 0.0, std)
+            elif name.endswith("bias"):
+                nn.init.zeros_(p)
+        nn.init.zeros_(self.head.weight)  # start from the mean state (and y for P2)
+
+    # -- normalised core (used by the trainer) ---------------------------------------------
+    def normalise(self, w: torch.Tensor) -> torch.Tensor:
+        return (w - self.in_mean) / self.in_std
+
+    def _outputs(self, h: torch.Tensor, z: torch.Tensor):
+        """Features h (..., d), normalised tokens z (..., 3) -> mean, log-variance (..., n_x)."""
+        h = self.ln_f(h)
+        mean = self.head(h) + z @ self.skip.t()
+        log_var = self.var_head(h.detach()).clamp(-12.0, 8.0)
+        return mean, log_var
+
+    def forward_normalised(self, z: torch.Tensor):
+        """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x)."""
+        h, _ = self._encode(z)
+        return self._outputs(h, z)
+
+    def _encode(self, z: torch.Tensor):
+        B, T, _ = z.shape
+        h = self.wte(z) + self.wpe(torch.arange(T, device=z.device))  # (B, T, d)
+        kv: list[torch.Tensor] = []
+        for block in self.blocks:
+            h, k, v = block(h)
+            kv.append(torch.stack([k, v]))  # (2, B, H, T, dh)
+        return h, kv
+
+    def _denormalise(self, mean: torch.Tensor, log_var: torch.Tensor):
+        return mean * self.x_std + self.x_mean, torch.exp(0.5 * log_var) * self.x_std
+
+    # -- raw interface (exported) ----------------------------------------------------------
+    def forward(self, w: torch.Tensor):
+        """w (B, T, 3) raw ``(u1, u2, y)``, T <= n_ctx -> x_hat, x_std (B, T, n_x) raw.
+
+        Position t of the output is the estimate from samples 0..t of the window.
+        """
+        z = self.normalise(w)
+        return self._denormalise(*self.forward_normalised(z))
+
+    @torch.jit.export
+    def new_cache(self, n_slots: int) -> torch.Tensor:
+        """An empty KV cache for ``n_slots`` streams: (n_layer, 2, n_slots, n_ctx, H, dh)."""
+        return torch.zeros(self.n_layer, 2, n_slots, self.n_ctx, self.n_head, self.d_head,
+                           dtype=self.in_mean.dtype, device=self.in_mean.device)
+
+    @torch.jit.export
+    def prefill(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor):
+        """Encode windows w (B, T, 3) raw into ``cache[:, :, slots, :T]``.
+
+        Returns the estimates at every position, as ``forward`` does: (B, T, n_x) twice.
+        """
+        z = self.normalise(w)
+        T = z.shape[1]
+        h, kv = self._encode(z)
+        for layer in range(self.n_layer):
+            cache[layer, 0, slots, :T] = kv[layer][0].transpose(1, 2)  # keys (B, T, H, dh)
+            cache[layer, 1, slots, :T] = kv[layer][1].transpose(1, 2)  # values
+        return self._denormalise(*self._outputs(h, z))
+
+    @torch.jit.export
+    def step(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor):
+        """Append one raw sample w (B, 3) per stream at position ``pos`` (B,) of its slot.
+
+        Stream b attends to positions 0..pos[b] of ``cache[:, :, slots[b]]``, which must hold
+        that stream's earlier samples (pos[b] < n_ctx). Returns x_hat, x_std (B, n_x).
+        """
+        z = self.normalise(w)[:, None, :]  # (B, 1, 3)
+        h = self.wte(z) + self.wpe(pos)[:, None, :]  # (B, 1, d)
+        n_keys = int(pos.max().item()) + 1
+        for layer, block in enumerate(self.blocks):
+            h = block.step(h, cache[layer, 0], cache[layer, 1], slots, pos, n_keys)
+        mean, log_var = self._outputs(h[:, 0], z[:, 0])
+        return self._denormalise(mean, log_var)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
