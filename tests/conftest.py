@@ -1,0 +1,151 @@
+"""Shared fixtures: a real uvicorn serving ``service.app:app`` on 127.0.0.1, Zenoh peers on
+loopback (explicit tcp/127.0.0.1 endpoints, multicast scouting off), seeded experiments."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+MISSING_MODEL = "/nonexistent/meta_filter.pt"  # EKF-only servers start fast without a model
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], object], timeout: float = 30.0, what: str = "condition"):
+    """Poll ``cond`` until it returns something truthy; fail after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+@dataclass
+class Server:
+    url: str
+    zenoh_endpoint: str | None
+    proc: subprocess.Popen
+    log_path: Path
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # graceful: runs the lifespan shutdown
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def start_server(log_dir: Path, **env: str) -> Server:
+    """``uvicorn service.app:app`` in a subprocess on a free port, with ``EVAP_*`` ``env``.
+
+    Zenoh listens on its own free loopback port unless ``EVAP_ZENOH=off``. Waits for /healthz.
+    """
+    port = free_port()
+    full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf", **env}
+    zenoh_endpoint = None
+    if full.get("EVAP_ZENOH", "on") != "off":
+        zenoh_endpoint = full.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")
+    log_path = log_dir / f"uvicorn-{port}.log"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
+         "--port", str(port), "--log-level", "warning", "--no-access-log"],
+        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **full},
+        stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
+    server = Server(f"http://127.0.0.1:{port}", zenoh_endpoint, proc, log_path)
+
+    def up() -> bool:
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited ({proc.returncode}):\n{server.log()}")
+        try:
+            return httpx.get(server.url + "/healthz", timeout=1.0).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    try:
+        wait_for(up, timeout=90.0, what="the server's /healthz")
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+@pytest.fixture(scope="module")
+def serve(tmp_path_factory) -> Iterator[Callable[..., Server]]:
+    """Factory: ``serve(EVAP_X="...")`` starts a server; all are stopped after the module."""
+    servers: list[Server] = []
+    log_dir = tmp_path_factory.mktemp("servers")
+
+    def _serve(**env: str) -> Server:
+        servers.append(start_server(log_dir, **env))
+        return servers[-1]
+
+    yield _serve
+    for s in servers:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def ekf_server(serve) -> Server:
+    """A server with the EKF backends only (no model), Zenoh off, small batch limit."""
+    return serve(EVAP_ZENOH="off", EVAP_MAX_BATCH_SAMPLES="50")
+
+
+def zenoh_config(connect: list[str], listen: list[str] | None = None):
+    """A peer config on loopback: explicit endpoints, multicast scouting off."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps(listen or []))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def experiments(n: int, T: int, seed: int) -> dict[str, np.ndarray]:
+    """``n`` seeded instances of the class, T samples each, as float64 numpy arrays."""
+    from training.simulate import sample_instances
+
+    data = sample_instances(n, T, torch.Generator().manual_seed(seed))
+    return {k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)}
+
+
+def reference_estimates(backend: str, params: np.ndarray | None, u: np.ndarray,
+                        y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x_hat, x_std (T, 2) of ``backend`` run directly on one experiment (no service), through
+    ``training.evaluate.run_backend`` (the evaluation harness's streaming loop)."""
+    from service.filters.ekf import EKF, AugmentedEKF
+    from training.evaluate import run_backend
+
+    cls = {"ekf": EKF, "ekf_augmented": AugmentedEKF}[backend]
+    data = {"u": u[None], "y": y[None], "params": np.zeros((1, 19))}  # params: see make
+    run = run_backend(backend, lambda _: cls(params), data, progress=False)
+    return run.x_hat[0], run.x_std[0]
