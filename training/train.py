@@ -51,6 +51,10 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     target: str = "x"  # x (true state, SPEC 1.7) or x_noiseless (the paper's target)
+    # The measured state's error is scored in units of the measurement-noise std (sqrt(R)),
+    # the hidden state's in its class std: in class units the P2 error (~1 kPa against a
+    # 15 kPa spread) is 100x smaller than X2's and the trunk would never learn to denoise.
+    measured_loss_scale: float = 2.0**0.5  # 0 = class std for every state
     pool_size: int = 256  # trajectories per simulated pool
     pool_reuse: float = 2.0  # windows drawn per trajectory before the pool is renewed
     p_start: float = 0.3  # share of windows that start at sample 0
@@ -129,12 +133,24 @@ def measure_normalisation(seed: int = 99, n: int = 512, T: int = 1000) -> dict:
 
 
 # -- loss and schedule -----------------------------------------------------------------------
-def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor):
-    """(total, mse, nll) in normalised units for raw windows w and target states x."""
+def state_weights(model: MetaFilter, cfg: TrainConfig) -> torch.Tensor:
+    """(n_x,) weights of the normalised squared errors (see ``measured_loss_scale``)."""
+    weights = torch.ones_like(model.x_std)
+    measured = int(model.skip.sum(dim=1).argmax()) if model.skip.any() else 1
+    if cfg.measured_loss_scale > 0:
+        weights[measured] = (model.x_std[measured] / cfg.measured_loss_scale) ** 2
+    return weights
+
+
+def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.Tensor):
+    """(total, mse, nll) in normalised units for raw windows w and target states x.
+
+    mse is weighted per state by ``weights`` (n_x,); the NLL is not (it only fits the
+    variance head, whose own scale absorbs any weight)."""
     z = model.normalise(w)
     x_n = (x - model.x_mean) / model.x_std
     mean, log_var = model.forward_normalised(z)
-    mse = (mean - x_n).pow(2).mean()
+    mse = ((mean - x_n).pow(2) * weights).mean()
     err2 = (mean.detach() - x_n).pow(2)
     nll = 0.5 * (log_var + err2 * torch.exp(-log_var)).mean()
     return mse + nll, mse, nll
@@ -155,13 +171,14 @@ def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
 
 
 @torch.no_grad()
-def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, device) -> dict:
+def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, device,
+                 weights: torch.Tensor) -> dict:
     model.eval()
     tot, mse, nll, sq = 0.0, 0.0, 0.0, torch.zeros(x.shape[-1])
     n = 0
     for i in range(0, len(w), 32):
         wb, xb = w[i:i + 32].to(device), x[i:i + 32].to(device)
-        t, m, l_ = losses(model, wb, xb)
+        t, m, l_ = losses(model, wb, xb, weights)
         x_hat, _ = model(wb)
         b = len(wb)
         tot, mse, nll = tot + t.item() * b, mse + m.item() * b, nll + l_.item() * b
@@ -215,6 +232,7 @@ def train(cfg: TrainConfig) -> dict:
         start_it, history, elapsed0 = ck["iter"], ck["history"], ck["elapsed"]
     stream = WindowStream(cfg, mcfg.n_ctx, gen)
     w_val, x_val = validation_set(cfg, mcfg.n_ctx)
+    weights = state_weights(model, cfg).to(device)
     autocast = device.type == "cuda"
     t0 = time.time()
     deadline = t0 + cfg.max_minutes * 60 if cfg.max_minutes > 0 else math.inf
@@ -230,7 +248,7 @@ def train(cfg: TrainConfig) -> dict:
         w, x = stream.next(cfg.batch_size)
         w, x = w.to(device), x.to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            loss, mse, _ = losses(model, w, x)
+            loss, mse, _ = losses(model, w, x, weights)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -238,7 +256,7 @@ def train(cfg: TrainConfig) -> dict:
         bar.set_postfix(loss=f"{loss.item():.4f}", mse=f"{mse.item():.4f}", lr=f"{lr:.1e}")
         last = it + 1 == cfg.iters or it + 1 == cfg.stop_at or time.time() > deadline
         if (it + 1) % cfg.val_every == 0 or last:
-            val = evaluate_val(model, w_val, x_val, device)
+            val = evaluate_val(model, w_val, x_val, device, weights)
             history.append({"iter": it + 1, "time_s": elapsed0 + time.time() - t0, **val})
             tqdm.write(json.dumps(history[-1]))
         if (it + 1) % cfg.ckpt_every == 0 or last:
