@@ -77,6 +77,14 @@ def _meta_filter(params: np.ndarray, opt: Options) -> StreamingFilter:
     return MetaFilter(_meta_engine(str(opt.model_path)))
 
 
+def _meta_filter_full_window(params: np.ndarray, opt: Options) -> StreamingFilter:
+    """The paper's deployment: the whole sliding window recomputed at every sample (slow)."""
+    _needs_nominal_Ts("meta_filter_full_window", opt)
+    from service.filters.meta import FullWindowMetaFilter
+
+    return FullWindowMetaFilter(_meta_engine(str(opt.model_path)))
+
+
 def _ekf_oracle(params: np.ndarray, opt: Options) -> StreamingFilter:
     from service.filters.ekf import EKF
 
@@ -105,6 +113,7 @@ def _class_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
 # name -> factory(params (19,), options) -> a fresh StreamingFilter for one instance.
 BACKENDS: dict[str, Callable[[np.ndarray, Options], StreamingFilter]] = {
     "meta_filter": _meta_filter,
+    "meta_filter_full_window": _meta_filter_full_window,
     "ekf_oracle": _ekf_oracle,
     "ekf_augmented": _ekf_augmented,
     "ekf_nominal": _ekf_nominal,

@@ -17,8 +17,10 @@ from service import plant
 
 FIGURES = ("abs_error_x1.png", "abs_error_x2.png", "boxplot.png", "cpu_time.png")
 COLORS = {"meta_filter": "tab:blue", "ekf_oracle": "tab:green", "ekf_augmented": "tab:orange",
-          "ekf_nominal": "tab:red", "class_pf": "tab:purple"}
-LINESTYLES = {"ekf_augmented": "--"}  # it sits on top of ekf_oracle: keep both visible
+          "ekf_nominal": "tab:red", "class_pf": "tab:purple",
+          "meta_filter_full_window": "tab:cyan"}
+# ekf_augmented sits on top of ekf_oracle (and the full window near meta_filter): keep both visible
+LINESTYLES = {"ekf_augmented": "--", "meta_filter_full_window": ":"}
 STATE_LABELS = (f"x1 = {plant.STATE_NAMES[0]} [%]", f"x2 = {plant.STATE_NAMES[1]} [kPa]")
 
 
