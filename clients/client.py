@@ -1,0 +1,173 @@
+"""``EvapClient``: the service's REST API from Python (httpx), with typed exceptions.
+
+    from clients.client import EvapClient
+    with EvapClient("http://127.0.0.1:8000") as c:
+        sid = c.create("ekf", params={"UA2": 7.1})["session_id"]
+        est = c.post(sid, u=[191.7, 215.9], y=[49.7])      # {"k", "x_hat", "x_std"}
+        many = c.post_many(sid, U, Y)                      # U (n, 2), Y (n, 1)
+
+Every error response ``{"error": kind, "detail": ...}`` is raised as the subclass of
+:class:`EvapClientError` for its kind (or, failing that, its status), in one function,
+:func:`error_from_response`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import httpx
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+
+
+class EvapClientError(Exception):
+    """An error the service reported: HTTP ``status``, ``kind`` and ``detail`` (its message)."""
+
+    def __init__(self, detail: str, status: int | None = None, kind: str | None = None):
+        super().__init__(f"{kind or 'error'} ({status}): {detail}" if status else detail)
+        self.detail, self.status, self.kind = detail, status, kind
+
+
+class InvalidInputError(EvapClientError):
+    """A sample or body the service refused (lengths, NaN/inf, non-numbers, malformed JSON)."""
+
+
+class InvalidParamsError(InvalidInputError):
+    pass
+
+
+class UnknownBackendError(InvalidInputError):
+    pass
+
+
+class NonFiniteEstimateError(EvapClientError):
+    """The sample would make the estimate non-finite; it was not applied."""
+
+
+class BatchTooLargeError(EvapClientError):
+    pass
+
+
+class UnknownSessionError(EvapClientError):
+    pass
+
+
+class SessionExistsError(EvapClientError):
+    pass
+
+
+class ServiceUnavailableError(EvapClientError):
+    """503 or 429: the service cannot take this now (no model, full, busy, shutting down)."""
+
+
+class ModelNotLoadedError(ServiceUnavailableError):
+    pass
+
+
+class TooManySessionsError(ServiceUnavailableError):
+    pass
+
+
+class BackloggedError(ServiceUnavailableError):
+    pass
+
+
+class ServerError(EvapClientError):
+    pass
+
+
+_BY_KIND: dict[str, type[EvapClientError]] = {
+    "invalid_input": InvalidInputError, "malformed_json": InvalidInputError,
+    "invalid_params": InvalidParamsError, "unknown_backend": UnknownBackendError,
+    "non_finite_estimate": NonFiniteEstimateError, "batch_too_large": BatchTooLargeError,
+    "unknown_session": UnknownSessionError, "session_exists": SessionExistsError,
+    "model_not_loaded": ModelNotLoadedError, "too_many_sessions": TooManySessionsError,
+    "backlog_full": BackloggedError, "shutting_down": ServiceUnavailableError,
+    "internal": ServerError,
+}
+_BY_STATUS: dict[int, type[EvapClientError]] = {
+    400: InvalidInputError, 404: UnknownSessionError, 409: SessionExistsError,
+    413: BatchTooLargeError, 422: InvalidInputError, 429: BackloggedError,
+    503: ServiceUnavailableError,
+}
+
+
+def error_from_response(r: httpx.Response) -> EvapClientError:
+    """The typed exception of an error response: by its ``kind``, else by its status."""
+    try:
+        body = r.json()
+        kind, detail = body.get("error"), str(body.get("detail", r.text))
+    except (ValueError, AttributeError):
+        kind, detail = None, r.text or r.reason_phrase
+    cls = _BY_KIND.get(kind) or _BY_STATUS.get(r.status_code) or (
+        ServerError if r.status_code >= 500 else EvapClientError)
+    return cls(detail, status=r.status_code, kind=kind)
+
+
+def _finite_list(v: Sequence[float] | Any, n: int, what: str) -> list[float]:
+    """``v`` as n finite floats: NaN/inf cannot be sent as JSON, so refuse them here."""
+    out = [float(x) for x in (v.tolist() if hasattr(v, "tolist") else v)]
+    if len(out) != n or not all(math.isfinite(x) for x in out):
+        raise InvalidInputError(f"{what} must be {n} finite numbers, got {out}")
+    return out
+
+
+class EvapClient:
+    """Synchronous client of one service (``base_url``); a context manager."""
+
+    def __init__(self, base_url: str = DEFAULT_URL, timeout: float = 30.0,
+                 client: httpx.Client | None = None):
+        self._http = client or httpx.Client(base_url=base_url, timeout=timeout)
+
+    def __enter__(self) -> EvapClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _call(self, method: str, path: str, body: dict | None = None) -> Any:
+        content = None if body is None else json.dumps(body, allow_nan=False)
+        headers = {} if body is None else {"content-type": "application/json"}
+        r = self._http.request(method, path, content=content, headers=headers)
+        if r.status_code >= 400:
+            raise error_from_response(r)
+        return None if r.status_code == 204 else r.json()
+
+    def create(self, backend: str | None = None, params: dict[str, float] | None = None,
+               session_id: str | None = None) -> dict:
+        """Open a session; returns ``{"session_id", "backend", "params", "k", ...}``."""
+        body = {k: v for k, v in (("backend", backend), ("params", params),
+                                  ("session_id", session_id)) if v is not None}
+        return self._call("POST", "/sessions", body)
+
+    def post(self, session_id: str, u: Sequence[float], y: Sequence[float]) -> dict:
+        """One sample ``u`` (2,), ``y`` (1,) -> ``{"k", "x_hat", "x_std"}``."""
+        return self._call("POST", f"/sessions/{session_id}/samples",
+                          {"u": _finite_list(u, 2, "u"), "y": _finite_list(y, 1, "y")})
+
+    def post_many(self, session_id: str, U: Iterable, Y: Iterable) -> list[dict]:
+        """Samples ``U`` (n, 2), ``Y`` (n, 1) in one request -> n estimates, in order."""
+        samples = [{"u": _finite_list(u, 2, "u"), "y": _finite_list(y, 1, "y")}
+                   for u, y in zip(U, Y, strict=True)]
+        return self._call("POST", f"/sessions/{session_id}/samples",
+                          {"samples": samples})["estimates"]
+
+    def get(self, session_id: str) -> dict:
+        """Session info with the last estimate (``"estimate"``: ``k``, ``x_hat``, ``x_std``)."""
+        return self._call("GET", f"/sessions/{session_id}")
+
+    def delete(self, session_id: str) -> None:
+        self._call("DELETE", f"/sessions/{session_id}")
+
+    def sessions(self) -> list[str]:
+        return self._call("GET", "/sessions")["sessions"]
+
+    def ready(self) -> dict:
+        """``/readyz`` whatever its status (it says what is not ready)."""
+        return self._http.get("/readyz").json()
