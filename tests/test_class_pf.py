@@ -1,0 +1,116 @@
+"""The class particle filter: better than the nominal EKF on x1, honest std, reproducible.
+
+Kept small (few instances, few thousand particles, short records); the SPEC-sized figure
+is measured with ``python -m training.class_pf``.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from service.filters.ekf import EKF
+from training.class_pf import ClassParticleFilter
+from training.simulate import sample_instances
+
+N_INST, T, N_PART = 4, 150, 3000
+
+
+@pytest.fixture(scope="module")
+def data():
+    d = sample_instances(N_INST, T, torch.Generator().manual_seed(21))
+    return {k: v.numpy() for k, v in d.items() if torch.is_tensor(v)}
+
+
+def run(filt, u, y):
+    out = [filt.step(u[k], y[k]) for k in range(len(u))]
+    return np.array([e.x_hat for e in out]), np.array([e.x_std for e in out])
+
+
+@pytest.fixture(scope="module")
+def pf_estimates(data):
+    est = [run(ClassParticleFilter(N_PART, seed=i), data["u"][i], data["y"][i])
+           for i in range(N_INST)]
+    return np.stack([e[0] for e in est]), np.stack([e[1] for e in est])
+
+
+def test_beats_the_nominal_ekf_on_x1(data, pf_estimates):
+    x_hat, _ = pf_estimates
+    nominal = np.stack([run(EKF(None), data["u"][i], data["y"][i])[0] for i in range(N_INST)])
+    rmse_pf = np.sqrt(((x_hat - data["x"]) ** 2).mean(axis=(0, 1)))
+    rmse_n = np.sqrt(((nominal - data["x"]) ** 2).mean(axis=(0, 1)))
+    assert rmse_pf[0] < 0.8 * rmse_n[0], (rmse_pf, rmse_n)
+    assert rmse_pf[1] < np.sqrt(2.0)  # a denoiser of y at least
+
+
+def test_std_is_consistent_with_the_error(data, pf_estimates):
+    """Normalised errors (x_hat - x) / x_std after a short transient have RMS of order 1
+    (a particle filter with few particles is somewhat overconfident, so the band is wide)."""
+    x_hat, x_std = pf_estimates
+    z = ((x_hat - data["x"]) / x_std)[:, 20:].reshape(-1, 2)
+    rms = np.sqrt((z**2).mean(axis=0))
+    assert np.all((rms > 0.5) & (rms < 2.5)), rms  # measured ~(1.6, 1.0) here
+    # P2's std settles below its k = 0 value (one measurement), while X2's, driven by the
+    # parameter uncertainty through the dynamics, grows from the prior's 2.9 on average.
+    assert x_std[:, -1, 1].mean() < x_std[:, 0, 1].mean()
+    assert x_std[:, -1, 0].mean() > x_std[:, 0, 0].mean()
+
+
+def test_first_estimate_is_the_prior_mean_updated_by_y0(data):
+    """At k = 0 the posterior is the prior x_s (1 + 0.2 U) weighted by N(y0; P2, 2).
+    X2's prior is independent of P2 and y, so its posterior mean is x_s[0] = 25 up to the
+    Monte Carlo error std(X2) / sqrt(ESS), with std(X2) = 0.2 * 25 / sqrt(3) and ESS at
+    least N / 10 (the likelihood is about a quarter of P2's prior width); P2's posterior
+    std is below the measurement's sqrt(2)."""
+    N = 20000
+    est = ClassParticleFilter(N, seed=3).step(data["u"][0, 0], data["y"][0, 0])
+    assert abs(est.x_hat[0] - 25.0) < 4 * (0.2 * 25.0 / np.sqrt(3.0)) / np.sqrt(N / 10)
+    assert abs(est.x_std[0] - 0.2 * 25.0 / np.sqrt(3.0)) < 0.1
+    assert est.x_std[1] < np.sqrt(2.0)
+
+
+def test_reset_replays_and_seeds_differ(data):
+    u, y = data["u"][0, :30], data["y"][0, :30]
+    pf = ClassParticleFilter(1000, seed=5)
+    a, _ = run(pf, u, y)
+    pf.reset()
+    b, _ = run(pf, u, y)
+    c, _ = run(ClassParticleFilter(1000, seed=6), u, y)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def _snapshot(pf):
+    return pf.k, pf.x.copy(), pf.p.copy(), pf.logw.copy(), pf.rng.bit_generator.state
+
+
+@pytest.mark.parametrize(
+    "u, y, match",
+    [
+        ([1.0, 2.0, 3.0], [50.0], r"u must have shape \(2,\)"),
+        ([np.nan, 2.0], [50.0], "u must be finite"),
+        ([191.7, 215.9], [np.inf], "y must be finite"),
+        ([191.7, 215.9], ["x"], "y must be 1 numbers"),
+    ],
+)
+def test_bad_input_raises_and_leaves_filter_unchanged(u, y, match):
+    pf = ClassParticleFilter(500, seed=1)
+    pf.step([191.7, 215.9], [50.0])
+    before = _snapshot(pf)
+    with pytest.raises(ValueError, match=match):
+        pf.step(u, y)
+    after = _snapshot(pf)
+    assert before[0] == after[0] and before[4] == after[4]
+    for a, b in zip(before[1:4], after[1:4], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_no_particle_in_range_raises_and_leaves_filter_unchanged():
+    pf = ClassParticleFilter(500, seed=1)
+    pf.step([1e9, 1e9], [50.0])  # a valid but absurd input drives every particle out of range
+    before = _snapshot(pf)
+    with pytest.raises(FloatingPointError, match="no particle"):
+        pf.step([191.7, 215.9], [50.0])
+    after = _snapshot(pf)
+    assert before[0] == after[0] and before[4] == after[4]
+    for a, b in zip(before[1:4], after[1:4], strict=True):
+        np.testing.assert_array_equal(a, b)
