@@ -165,7 +165,8 @@ class _KalmanStep:
             self._eval()
         else:
             self._filterpy_step(u, y)
-        x_std = np.sqrt(self._P_post.diagonal()[:self.n_out])
+        with np.errstate(invalid="ignore"):  # a negative variance fails the check below
+            x_std = np.sqrt(self._P_post.diagonal()[:self.n_out])
         if not (np.isfinite(self._out).all() and np.isfinite(x_std).all()):
             if self.engine == "filterpy":  # undo: the prior lives in the filterpy object
                 self._kf.x, self._kf.P = self._x.reshape(-1, 1).copy(), self._P.copy()
