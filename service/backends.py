@@ -1,9 +1,11 @@
 """The backend registry: a backend name + parameters -> a per-session streaming filter.
 
-Each backend owns ONE worker thread (a 1-worker executor): every call that touches its
-filters (open, step, close) runs there, one at a time. That thread is the single consumer of
-every session's sample queue (see :mod:`service.batching`), which is what serialises the steps
-of a session, and it is the one thread the meta-filter engine (not thread-safe) is called from.
+Each backend owns ONE worker thread (a 1-worker executor): its filters are opened and closed
+there and, unless the backend steps ``inline`` on the event loop (the EKFs, whose steps take
+microseconds), stepped there, one round at a time. The backend's micro-batcher is the single
+consumer of every session's sample queue (see :mod:`service.batching`), which is what
+serialises the steps of a session; the worker is the one thread the meta-filter engine (not
+thread-safe) is ever called from.
 
 - ``ekf``, ``ekf_augmented``: :class:`service.filters.ekf.EKF` / ``AugmentedEKF`` with the
   session's 19 parameters (nominal by default). ``step_many`` steps them one by one.
@@ -50,6 +52,7 @@ class Backend:
     window_s: float = 0.0
     max_batch: int = 256
     per_session: int = 64
+    inline = False  # step on the event loop itself (for steps of microseconds)
 
     def __init__(self, metrics: Metrics):
         self.metrics = metrics
@@ -85,7 +88,14 @@ class Backend:
 
 
 class EKFBackend(Backend):
-    """``ekf`` / ``ekf_augmented``: one :mod:`service.filters.ekf` object per session."""
+    """``ekf`` / ``ekf_augmented``: one :mod:`service.filters.ekf` object per session.
+
+    A step is a few microseconds of compiled CasADi, far less than a hop to the worker thread
+    and back (a GIL handoff), so rounds run inline on the event loop; open and close still run
+    in the worker thread, never on a filter that a round can hold.
+    """
+
+    inline = True
 
     def __init__(self, name: str, metrics: Metrics):
         from service.filters import ekf  # CasADi import and jit compile happen once, here

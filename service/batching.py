@@ -141,6 +141,16 @@ class MicroBatcher:
             self._ready[session] = session.queue[0].arrived
             self._wake.set()
 
+    def step_now(self, session: Session) -> None:
+        """Inline backends: step ``session``'s queued samples right now, on the event loop
+        (no wake-up of the batcher task), if nothing of it is queued or in a round before."""
+        if not self.backend.inline or session.busy or session in self._ready:
+            self.notify(session)
+            return
+        lanes = self._take_from([session])
+        if lanes:
+            self._apply(lanes, _run_round(self.backend, lanes))
+
     def discard(self, session: Session) -> None:
         self._ready.pop(session, None)
 
@@ -160,7 +170,10 @@ class MicroBatcher:
                     continue
                 self._inflight = lanes
                 try:
-                    results = await loop.run_in_executor(b.executor, _run_round, b, lanes)
+                    if b.inline:
+                        results = _run_round(b, lanes)
+                    else:
+                        results = await loop.run_in_executor(b.executor, _run_round, b, lanes)
                 except Exception as exc:  # the loop must survive anything
                     log.exception("%s round failed", b.name)
                     results = [[(job, n, exc) for job, n in samples] for _, samples in lanes]
@@ -168,9 +181,14 @@ class MicroBatcher:
                 self._apply(lanes, results)
 
     def _take(self) -> list[tuple[Session, list[tuple[Job, int]]]]:
-        lanes = []
-        for session in list(itertools.islice(self._ready, self.backend.max_batch)):
+        sessions = list(itertools.islice(self._ready, self.backend.max_batch))
+        for session in sessions:
             del self._ready[session]
+        return self._take_from(sessions)
+
+    def _take_from(self, sessions: list[Session]) -> list[tuple[Session, list[tuple[Job, int]]]]:
+        lanes = []
+        for session in sessions:
             samples: list[tuple[Job, int]] = []
             for job in session.queue:
                 while job.taken < job.n and len(samples) < self.backend.per_session:

@@ -204,7 +204,11 @@ class SessionStore:
         job = Job(s, U, Y, transport, asyncio.get_running_loop().create_future())
         s.queue.append(job)
         s.last_seen, s.last_seen_at = job.arrived, time.time()
-        self.batchers[s.backend.name].notify(s)
+        batcher = self.batchers[s.backend.name]
+        if s.filter is not None and len(s.queue) == 1:
+            batcher.step_now(s)  # inline backends step at once; the others are scheduled
+        else:
+            batcher.notify(s)
         return job
 
     # --- deletion and eviction ----------------------------------------------------------

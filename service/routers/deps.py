@@ -1,4 +1,8 @@
-"""``Annotated`` dependency aliases, so route signatures read as plain types."""
+"""``Annotated`` dependency aliases, so route signatures read as plain types.
+
+The providers are ``async``: FastAPI runs a plain ``def`` dependency in a worker thread,
+one thread hop per request for a mere attribute lookup.
+"""
 
 from __future__ import annotations
 
@@ -12,19 +16,19 @@ from service.sessions import SessionStore
 from service.settings import Settings
 
 
-def _store(request: Request) -> SessionStore:
+async def _store(request: Request) -> SessionStore:
     return request.app.state.store
 
 
-def _settings(request: Request) -> Settings:
+async def _settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def _metrics(request: Request) -> Metrics:
+async def _metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
-def _backends(request: Request) -> Backends:
+async def _backends(request: Request) -> Backends:
     return request.app.state.backends
 
 

@@ -1,0 +1,248 @@
+"""Load benchmark of the service: HTTP throughput with wrk, Zenoh throughput, p50/p99 (JSON).
+
+    python -m benchmarks.load --backends ekf,meta_filter --seconds 15 --json load.json
+
+For each backend it starts ``uvicorn service.app:app`` on 127.0.0.1 (free ports, Zenoh peer on
+loopback, multicast off), then:
+
+- HTTP: creates 64 sessions and runs ``wrk`` (Debian's package; installed with apt if missing)
+  with 64 connections and a Lua script that posts one-sample bodies round robin over the 64
+  sessions; reports requests/s, latency p50/p99 (wrk's), non-2xx responses and the samples
+  the service counted as applied.
+- Zenoh: creates 64 fresh sessions, a publisher peer on loopback pushes samples round robin
+  for all of them, keeping at most ``--zenoh-window`` samples in flight, and counts the
+  ``evap/<id>/x_hat`` estimates that come back (each checked to be the next k of its
+  session); reports samples/s and put-to-estimate latency p50/p99.
+
+The meta-filter needs a model: ``--model`` (default the shipped ``models/meta_filter.pt``);
+if it is missing, an untrained model of ``--preset`` (the shipped architecture) is exported
+to a temp file: timings depend on the architecture, not on the weights. Timings on a shared
+machine say what the machine gave this run; the JSON records the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import queue
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from tests.conftest import free_port, start_server, wait_for, zenoh_config  # noqa: E402
+
+N_SESSIONS = 64
+U_S, Y_S = (191.713, 215.888), 49.743
+
+LUA = """
+local ids = {%(ids)s}
+local bodies = {%(bodies)s}
+local i = 0
+request = function()
+  i = i + 1
+  local n = (i %% #ids) + 1
+  return wrk.format("POST", "/sessions/" .. ids[n] .. "/samples",
+                    {["Content-Type"] = "application/json"}, bodies[(i %% #bodies) + 1])
+end
+"""
+
+
+def sample_bodies(n: int, seed: int) -> list[dict]:
+    """n plausible samples around the steady state (PRBS-like +/-20 inputs, noisy y)."""
+    rng = np.random.default_rng(seed)
+    u = np.array(U_S) + 20.0 * rng.choice([-1.0, 1.0], size=(n, 2))
+    y = Y_S + rng.normal(0.0, 1.0, size=(n, 1))
+    return [{"u": uk.tolist(), "y": yk.tolist()} for uk, yk in zip(u, y, strict=True)]
+
+
+def ensure_wrk() -> str:
+    path = shutil.which("wrk")
+    if path is None:
+        print("wrk not found: installing Debian's wrk with apt-get", file=sys.stderr)
+        subprocess.run(["apt-get", "install", "-y", "-qq", "wrk"], check=True)
+        path = shutil.which("wrk")
+    return path
+
+
+def _ms(text: str) -> float:
+    m = re.fullmatch(r"([\d.]+)(us|ms|s)", text)
+    return float(m.group(1)) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[m.group(2)]
+
+
+def _applied(http: httpx.Client, backend: str, transport: str) -> float:
+    key = f'evap_samples_total{{backend="{backend}",transport="{transport}"}} '
+    for line in http.get("/metrics").text.splitlines():
+        if line.startswith(key):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def bench_http(url: str, backend: str, seconds: float, threads: int) -> dict:
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
+               for _ in range(N_SESSIONS)]
+        before = _applied(http, backend, "http")
+        bodies = sample_bodies(256, seed=1)
+        with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
+            f.write(LUA % {"ids": ", ".join(f'"{i}"' for i in ids),
+                           "bodies": ", ".join("'" + json.dumps(b) + "'" for b in bodies)})
+        cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
+               "-s", f.name, url]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        os.unlink(f.name)
+        applied = _applied(http, backend, "http") - before
+        for sid in ids:
+            http.delete(f"/sessions/{sid}")
+    lat = dict(re.findall(r"^\s+(50|75|90|99)%\s+(\S+)\s*$", out, re.M))
+    if "99" not in lat:
+        raise RuntimeError(f"cannot read wrk's latency distribution:\n{out}")
+    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    return {"samples_per_s": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),
+            "p50_ms": _ms(lat["50"]), "p99_ms": _ms(lat["99"]),
+            "non_2xx": int(non2xx.group(1)) if non2xx else 0, "samples_applied": applied,
+            "sessions": N_SESSIONS, "connections": N_SESSIONS, "wrk_threads": threads,
+            "seconds": seconds, "command": " ".join(cmd[:-3] + ["-s", "post.lua", url])}
+
+
+def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window: int) -> dict:
+    import zenoh
+
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
+               for _ in range(N_SESSIONS)]
+    index = {sid: i for i, sid in enumerate(ids)}
+    sent_at = np.zeros((N_SESSIONS, per_session))
+    got_at = np.full((N_SESSIONS, per_session), np.nan)
+    next_k = [0] * N_SESSIONS
+    done = threading.Event()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    lock = threading.Lock()
+    received = [0, 0]  # estimates, out-of-order
+
+    def on_x_hat(s) -> None:  # never blocks: a dict lookup, an array write
+        t = time.perf_counter()
+        sid = str(s.key_expr).split("/")[1]
+        i = index.get(sid)
+        if i is None:
+            return
+        inbox.put((i, t, s.payload.to_bytes()))
+
+    def consume() -> None:
+        while received[0] < N_SESSIONS * per_session:
+            i, t, payload = inbox.get()
+            k = json.loads(payload)["k"]
+            with lock:
+                if k != next_k[i]:
+                    received[1] += 1
+                next_k[i] = k + 1
+                got_at[i, k] = t
+                received[0] += 1
+        done.set()
+
+    bodies = [json.dumps(b) for b in sample_bodies(512, seed=2)]
+    with zenoh.open(zenoh_config([endpoint])) as z:
+        sub = z.declare_subscriber("evap/*/x_hat", on_x_hat)
+        pubs = [z.declare_publisher(f"evap/{sid}/samples") for sid in ids]
+        wait_for(lambda: all(p.matching_status.matching for p in pubs), what="matching")
+        # The service must know our subscriber before we count: probe with an extra session.
+        with httpx.Client(base_url=url, timeout=30.0) as http:
+            probe = http.post("/sessions", json={"backend": "ekf"}).json()["session_id"]
+            seen = threading.Event()
+            psub = z.declare_subscriber(f"evap/{probe}/x_hat", lambda s: seen.set())
+            wait_for(lambda: http.post(f"/sessions/{probe}/samples", json=json.loads(
+                bodies[0])) and seen.wait(0.2), what="the probe estimate")
+            psub.undeclare()
+            http.delete(f"/sessions/{probe}")
+        consumer = threading.Thread(target=consume, daemon=True)
+        consumer.start()
+        t0 = time.perf_counter()
+        n = 0
+        for k in range(per_session):
+            for i, pub in enumerate(pubs):
+                while n - received[0] >= window:  # flow control: at most `window` in flight
+                    time.sleep(0.0002)
+                sent_at[i, k] = time.perf_counter()
+                pub.put(bodies[n % len(bodies)])
+                n += 1
+        ok = done.wait(timeout=120.0)
+        t1 = np.nanmax(got_at)
+        sub.undeclare()
+    lat = (got_at - sent_at)[np.isfinite(got_at)] * 1e3
+    total = N_SESSIONS * per_session
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        for sid in ids:
+            http.delete(f"/sessions/{sid}")
+    return {"samples_per_s": float(np.isfinite(got_at).sum() / (t1 - t0)),
+            "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+            "sent": total, "received": int(np.isfinite(got_at).sum()),
+            "out_of_order": received[1], "complete": bool(ok), "sessions": N_SESSIONS,
+            "samples_per_session": per_session, "window": window}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.load", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backends", default="ekf,meta_filter")
+    ap.add_argument("--model", default=str(ROOT / "models" / "meta_filter.pt"))
+    ap.add_argument("--preset", default="cpu", help="untrained stand-in if --model is missing")
+    ap.add_argument("--seconds", type=float, default=15.0, help="wrk duration per backend")
+    ap.add_argument("--wrk-threads", type=int, default=2)
+    ap.add_argument("--zenoh-samples", type=int, default=200, help="per session")
+    ap.add_argument("--zenoh-window", type=int, default=1024, help="samples in flight at most")
+    ap.add_argument("--microbatch-ms", default="2")
+    ap.add_argument("--threads", default="1", help="EVAP_THREADS (torch) of the service")
+    ap.add_argument("--json", default=None, help="write the results here too")
+    a = ap.parse_args(argv)
+
+    model, model_note = Path(a.model), "shipped"
+    tmp = Path(tempfile.mkdtemp(prefix="evap-load-"))
+    backends = [b.strip() for b in a.backends.split(",") if b.strip()]
+    if "meta_filter" in backends and not model.is_file():
+        from training.export import export_untrained
+
+        model = export_untrained(tmp / f"untrained-{a.preset}.pt", preset=a.preset)
+        model_note = f"untrained stand-in, preset {a.preset!r} (shipped model missing)"
+    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                       "python": platform.python_version(),
+                       "loadavg_before": os.getloadavg()},
+           "model": {"path": str(model), "note": model_note},
+           "settings": {"EVAP_MICROBATCH_MS": a.microbatch_ms, "EVAP_THREADS": a.threads},
+           "backends": {}}
+    for backend in backends:
+        server = start_server(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
+                              EVAP_ZENOH="on", EVAP_ZENOH_LISTEN=f"tcp/127.0.0.1:{free_port()}",
+                              EVAP_MICROBATCH_MS=a.microbatch_ms, EVAP_THREADS=a.threads,
+                              EVAP_MAX_SESSIONS="512")
+        try:
+            print(f"{backend}: HTTP with wrk for {a.seconds:g} s ...", file=sys.stderr)
+            res = {"http": bench_http(server.url, backend, a.seconds, a.wrk_threads)}
+            print(f"{backend}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples ...",
+                  file=sys.stderr)
+            res["zenoh"] = bench_zenoh(server.url, server.zenoh_endpoint, backend,
+                                       a.zenoh_samples, a.zenoh_window)
+        finally:
+            server.stop()
+        out["backends"][backend] = res
+    out["machine"]["loadavg_after"] = os.getloadavg()
+    text = json.dumps(out, indent=2)
+    print(text)
+    if a.json:
+        Path(a.json).write_text(text + "\n")
+    return out
+
+
+if __name__ == "__main__":
+    main()
