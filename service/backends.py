@@ -57,6 +57,11 @@ class Backend:
     def __init__(self, metrics: Metrics):
         self.metrics = metrics
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"evap-{self.name}")
+        # Labelled children looked up once: labels() costs more than a step of an EKF.
+        self._step_seconds = metrics.step_seconds.labels(backend=self.name)
+        self._batch_size = metrics.batch_size.labels(backend=self.name)
+        self.samples = {t: metrics.samples.labels(backend=self.name, transport=t)
+                        for t in ("http", "zenoh")}
 
     def check_params(self, params: dict[str, float] | None) -> np.ndarray | None:
         """Validated parameters (raises :class:`InvalidParamsError`); runs on the event loop."""
@@ -79,8 +84,8 @@ class Backend:
     def timed_step_many(self, filters: list, U: np.ndarray, Y: np.ndarray) -> list:
         t0 = time.perf_counter()
         out = self.step_many(filters, U, Y)
-        self.metrics.step_seconds.labels(backend=self.name).observe(time.perf_counter() - t0)
-        self.metrics.batch_size.labels(backend=self.name).observe(len(filters))
+        self._step_seconds.observe(time.perf_counter() - t0)
+        self._batch_size.observe(len(filters))
         return out
 
     def shutdown(self) -> None:

@@ -81,8 +81,8 @@ def _run_round(backend: Backend, lanes: list[tuple[Session, list[tuple[Job, int]
         if not idx:
             break
         picks = [lanes[i][1][j] for i in idx]
-        U = np.stack([job.U[n] for job, n in picks])  # (B, 2)
-        Y = np.stack([job.Y[n] for job, n in picks])  # (B, 1)
+        U = np.array([job.U[n] for job, n in picks])  # (B, 2)
+        Y = np.array([job.Y[n] for job, n in picks])  # (B, 1)
         try:
             results = backend.timed_step_many([lanes[i][0].filter for i in idx], U, Y)
         except Exception as exc:  # a failed call as a whole: report it on every sample
@@ -229,4 +229,4 @@ class MicroBatcher:
                         session.queue.remove(job)
             self.notify(session)
         for transport, c in counts.items():
-            self.metrics.samples.labels(backend=self.backend.name, transport=transport).inc(c)
+            self.backend.samples[transport].inc(c)

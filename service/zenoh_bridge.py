@@ -9,8 +9,9 @@
   (``evap_zenoh_dropped_total{reason}``) and a JSON ``{session_id, error, detail}`` on
   ``evap/<session_id>/error``; it never changes the session.
 
-The subscriber callback runs on a Zenoh thread: it copies the key and payload and hands them
-to the event loop with ``loop.call_soon_threadsafe``; it never blocks and never calls Zenoh.
+The subscriber callback runs on a Zenoh thread: it copies the key and payload into a bounded
+inbox and, once per burst, wakes the event loop with ``loop.call_soon_threadsafe``; it never
+blocks and never calls Zenoh. The loop drains the inbox in arrival order.
 Publications go through a bounded queue to one publisher thread, so neither the event loop
 nor a Zenoh callback ever waits on the network.
 """
@@ -18,6 +19,7 @@ nor a Zenoh callback ever waits on the network.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import functools
 import json
@@ -43,6 +45,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("evap.zenoh")
 
 SAMPLES_KEY = "evap/*/samples"
+DRAIN_MAX = 1024  # messages handled per event-loop callback
 
 
 def build_config(settings: Settings) -> zenoh.Config:
@@ -88,6 +91,8 @@ class ZenohBridge:
         self._sub = None
         self._store: SessionStore | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._drain_due = False
 
     @property
     def up(self) -> bool:
@@ -124,12 +129,29 @@ class ZenohBridge:
 
     # --- Zenoh thread -------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        # RuntimeError: the loop is closed, the service is shutting down.
-        with contextlib.suppress(RuntimeError):
-            self._loop.call_soon_threadsafe(self._handle, str(sample.key_expr),
-                                            sample.payload.to_bytes())
+        """Copy the message into the inbox; wake the loop only if it is not already due to
+        drain it (one wake-up per burst, not per message)."""
+        if len(self._inbox) >= self.settings.zenoh_queue:  # bounded, even if the loop stalls
+            self.metrics.zenoh_dropped.labels(reason="inbox_full").inc()
+            return
+        self._inbox.append((str(sample.key_expr), sample.payload.to_bytes()))
+        if not self._drain_due:
+            self._drain_due = True
+            # RuntimeError: the loop is closed, the service is shutting down.
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._drain)
 
     # --- event loop ---------------------------------------------------------------------
+    def _drain(self) -> None:
+        self._drain_due = False  # before draining: a message appended from now on re-arms it
+        for _ in range(DRAIN_MAX):
+            if not self._inbox:
+                return
+            self._handle(*self._inbox.popleft())
+        if not self._drain_due:  # more left: let other work run, then go on
+            self._drain_due = True
+            self._loop.call_soon(self._drain)
+
     def _handle(self, key: str, payload: bytes) -> None:
         self.metrics.zenoh_received.inc()
         sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk

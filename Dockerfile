@@ -1,0 +1,38 @@
+# The evap-metafilter service: uvicorn service.app:app (REST on 8000, Zenoh peer on 7447).
+#
+#   docker build -t evap-metafilter .
+#   docker run --rm -p 127.0.0.1:8000:8000 -p 127.0.0.1:7447:7447 evap-metafilter
+#
+# Inside the container the service must bind 0.0.0.0 to be reachable through the published
+# ports (the explicit setting SPEC 6 asks for); publish them on 127.0.0.1 as above to keep the
+# host side on loopback. Multicast scouting stays off. Without models/meta_filter.pt in the
+# build context the service runs the EKF backends only (/readyz says so).
+# For a smaller image, pass a CPU-only torch wheel index: --build-arg PIP_EXTRA_INDEX_URL=...
+FROM python:3.11-slim
+
+# gcc: CasADi jit-compiles the EKF step (without it the EKFs fall back to the slower VM).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
+
+ARG PIP_EXTRA_INDEX_URL=""
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY service ./service
+COPY clients ./clients
+COPY training ./training
+RUN pip install --no-cache-dir .
+COPY models ./models
+
+RUN useradd --create-home evap
+USER evap
+
+ENV EVAP_MODEL=/app/models/meta_filter.pt \
+    EVAP_ZENOH=on \
+    EVAP_ZENOH_MODE=peer \
+    EVAP_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
+    EVAP_ZENOH_MULTICAST=off \
+    OMP_NUM_THREADS=1
+EXPOSE 8000 7447
+HEALTHCHECK --interval=30s --timeout=3s CMD python -c "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz')"
+CMD ["uvicorn", "service.app:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log"]
