@@ -115,7 +115,7 @@ BAD_SAMPLES = [
     ("u not a list", '{"u": 191.7, "y": [49.7]}', 422, "invalid_input", "u"),
     ("extra field", '{"u": [191.7, 215.9], "y": [49.7], "z": 1}', 422, "invalid_input", "z"),
     ("not JSON", '{"u": [191.7, 215.9], "y": [49.7', 400, "malformed_json", "JSON"),
-    ("empty body", "", 422, "invalid_input", "body"),
+    ("empty body", "", 400, "malformed_json", "JSON"),
     ("a list", "[1, 2, 3]", 422, "invalid_input", ""),
     ("empty batch", '{"samples": []}', 422, "invalid_input", "samples"),
     ("NaN inside a batch", '{"samples": [{"u": [191.7, 215.9], "y": [49.7]}, '

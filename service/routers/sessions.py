@@ -5,10 +5,11 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Body, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import Discriminator, Tag
+from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
 
+from service.errors import from_validation
 from service.routers.deps import StoreDep
 from service.schemas import (
     EstimateOut,
@@ -20,7 +21,7 @@ from service.schemas import (
     SessionList,
     SessionOut,
 )
-from service.sessions import estimate_dict
+from service.sessions import SessionStore, estimate_dict
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -34,9 +35,6 @@ def _which(v: object) -> str:
 SamplesBody = Annotated[
     Annotated[Sample, Tag("sample")] | Annotated[SampleBatch, Tag("batch")],
     Discriminator(_which),
-    Body(examples=[{"u": [191.713, 215.888], "y": [49.743]},
-                   {"samples": [{"u": [191.7, 215.9], "y": [49.7]},
-                                {"u": [211.7, 195.9], "y": [49.9]}]}]),
 ]
 
 
@@ -66,11 +64,27 @@ async def delete_session(session_id: str, store: StoreDep) -> Response:
     return Response(status_code=204)
 
 
+_SAMPLES = TypeAdapter(SamplesBody)
+
+
 @router.post("/{session_id}/samples", response_model=EstimateOut | EstimatesOut,
-             responses={**_ERRORS, 413: {"description": "batch too large"}})
-async def post_samples(session_id: str, body: SamplesBody, store: StoreDep) -> JSONResponse:
+             responses={**_ERRORS, 413: {"description": "batch too large"}},
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "application/json": {"schema": {"oneOf": [
+                     {"$ref": "#/components/schemas/Sample"},
+                     {"$ref": "#/components/schemas/SampleBatch"}]}}}}})
+async def post_samples(session_id: str, request: Request) -> JSONResponse:
     """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
-    ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied."""
+    ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied.
+
+    The body is parsed and validated in one pass by pydantic-core (the hot path: FastAPI's
+    own body machinery costs more than an EKF step); errors are the same as elsewhere.
+    """
+    store: SessionStore = request.app.state.store
+    try:
+        body = _SAMPLES.validate_json(await request.body())
+    except ValidationError as exc:
+        raise from_validation(exc.errors()) from None
     samples = body.samples if isinstance(body, SampleBatch) else [body]
     U = np.array([s.u for s in samples])  # (n, 2)
     Y = np.array([s.y for s in samples])  # (n, 1)
