@@ -23,7 +23,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -67,24 +67,30 @@ class Job:
             self.future.set_exception(exc)
 
 
-def _run_round(backend: Backend, lanes: list[tuple[Session, list[tuple[Job, int]]]]) -> list:
+Lane = tuple["Session", Any, list[tuple[Job, int]]]  # (session, its filter, samples taken)
+
+
+def _run_round(backend: Backend, lanes: list[Lane]) -> list:
     """Worker thread: step each lane's samples in order, one ``step_many`` per depth j.
+
+    Each lane carries the filter as it was when the round was taken on the event loop: a
+    session removed meanwhile has its filter closed only after this round (same FIFO worker).
 
     Returns, per lane, ``[(job, i, Estimate | Exception), ...]``; after a failure the
     remaining samples of the same job are skipped (not stepped).
     """
     out: list[list] = [[] for _ in lanes]
     dead: set[int] = set()  # ids of jobs that failed in this round
-    for j in range(max(len(samples) for _, samples in lanes)):
-        idx = [i for i, (_, samples) in enumerate(lanes)
+    for j in range(max(len(samples) for _, _, samples in lanes)):
+        idx = [i for i, (_, _, samples) in enumerate(lanes)
                if j < len(samples) and id(samples[j][0]) not in dead]
         if not idx:
             break
-        picks = [lanes[i][1][j] for i in idx]
+        picks = [lanes[i][2][j] for i in idx]
         U = np.array([job.U[n] for job, n in picks])  # (B, 2)
         Y = np.array([job.Y[n] for job, n in picks])  # (B, 1)
         try:
-            results = backend.timed_step_many([lanes[i][0].filter for i in idx], U, Y)
+            results = backend.timed_step_many([lanes[i][1] for i in idx], U, Y)
         except Exception as exc:  # a failed call as a whole: report it on every sample
             log.exception("%s step_many failed", backend.name)
             results = [exc] * len(idx)
@@ -129,7 +135,7 @@ class MicroBatcher:
         if self._task is not None:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)
-        for _, samples in self._inflight:  # their results will never be applied
+        for _, _, samples in self._inflight:  # their results will never be applied
             for job, _ in samples:
                 job.fail(ShuttingDownError("the service shut down"))
 
@@ -176,17 +182,17 @@ class MicroBatcher:
                         results = await loop.run_in_executor(b.executor, _run_round, b, lanes)
                 except Exception as exc:  # the loop must survive anything
                     log.exception("%s round failed", b.name)
-                    results = [[(job, n, exc) for job, n in samples] for _, samples in lanes]
+                    results = [[(job, n, exc) for job, n in samples] for _, _, samples in lanes]
                 self._inflight = []
                 self._apply(lanes, results)
 
-    def _take(self) -> list[tuple[Session, list[tuple[Job, int]]]]:
+    def _take(self) -> list[Lane]:
         sessions = list(itertools.islice(self._ready, self.backend.max_batch))
         for session in sessions:
             del self._ready[session]
         return self._take_from(sessions)
 
-    def _take_from(self, sessions: list[Session]) -> list[tuple[Session, list[tuple[Job, int]]]]:
+    def _take_from(self, sessions: list[Session]) -> list[Lane]:
         lanes = []
         for session in sessions:
             samples: list[tuple[Job, int]] = []
@@ -200,27 +206,27 @@ class MicroBatcher:
                 session.queue.popleft()
             if samples:
                 session.busy = True
-                lanes.append((session, samples))
+                lanes.append((session, session.filter, samples))
         return lanes
 
     def _apply(self, lanes, results) -> None:
         """Event loop: commit the estimates to the sessions, resolve jobs, publish."""
         counts: Counter[str] = Counter()
-        for (session, _), items in zip(lanes, results, strict=True):
+        for (session, _, _), items in zip(lanes, results, strict=True):
             session.busy = False
             for job, n, r in items:
-                if job.future.done():
-                    continue
                 if session.closed:
                     job.fail(session.closed_error())
                     continue
                 if isinstance(r, Estimate):
+                    # The filter has stepped: commit, even if nobody waits for the answer
+                    # (an HTTP client that went away), so the session stays consistent.
                     session.commit(r, job.U[n], job.Y[n])
                     job.estimates.append(r)
                     counts[job.transport] += 1
                     if self.on_estimate is not None:
                         self.on_estimate(session, r)
-                    if len(job.estimates) == job.n:
+                    if len(job.estimates) == job.n and not job.future.done():
                         job.future.set_result(job.estimates)
                 else:
                     err = _error_for(r, job, n, session.k + 1)

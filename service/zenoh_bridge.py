@@ -165,6 +165,8 @@ class ZenohBridge:
         job.future.add_done_callback(functools.partial(self._job_done, sid))
 
     def _job_done(self, sid: str, fut: asyncio.Future) -> None:
+        if fut.cancelled():
+            return
         exc = fut.exception()
         if exc is not None:
             self._drop(sid, exc if isinstance(exc, EvapError) else EvapError(str(exc)))

@@ -119,3 +119,32 @@ def test_zenoh_samples_of_many_sessions_share_model_calls(meta_server, model_pat
     s1, c1 = _histogram(m1, "evap_batch_size", "meta_filter")
     assert s1 - s0 == n * T - 1  # every sample stepped once
     assert (s1 - s0) / (c1 - c0) > 2  # ... in calls of several sessions on average
+
+
+async def _delete_during_batch(url: str, data: dict) -> tuple:
+    async with httpx.AsyncClient(base_url=url, timeout=60.0) as client:
+        a, b = [(await client.post("/sessions", json={"backend": "meta_filter"})).json()[
+            "session_id"] for _ in range(2)]
+
+        def batch(i: int) -> dict:
+            return {"samples": [{"u": uk.tolist(), "y": yk.tolist()}
+                                for uk, yk in zip(data["u"][i], data["y"][i], strict=True)]}
+
+        ra, rb, rd = await asyncio.gather(client.post(f"/sessions/{a}/samples", json=batch(0)),
+                                          client.post(f"/sessions/{b}/samples", json=batch(1)),
+                                          client.delete(f"/sessions/{a}"))
+        return ra, rb, rd, (await client.get(f"/sessions/{a}")).status_code
+
+
+def test_delete_during_a_batch_spares_the_other_sessions(meta_server, model_path):
+    data = experiments(2, 60, seed=23)  # 60 samples: several rounds of 16 per session
+    ra, rb, rd, after = asyncio.run(_delete_during_batch(meta_server.url, data))
+    assert rd.status_code == 204 and after == 404
+    assert ra.status_code in (200, 404)  # finished before the delete, or cut by it
+    if ra.status_code == 404:
+        assert ra.json()["error"] == "unknown_session"
+    assert rb.status_code == 200
+    ref_x, _ = alone(model_path, data["u"][1], data["y"][1])
+    np.testing.assert_allclose([e["x_hat"] for e in rb.json()["estimates"]], ref_x, rtol=1e-5,
+                               atol=1e-4)
+    assert "Traceback" not in meta_server.log()
