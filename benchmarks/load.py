@@ -117,6 +117,37 @@ def bench_http(url: str, backend: str, seconds: float, threads: int) -> dict:
             "seconds": seconds, "command": " ".join(cmd[:-3] + ["-s", "post.lua", url])}
 
 
+def bench_baseline(seconds: float, threads: int) -> dict:
+    """wrk on :mod:`benchmarks.trivial_app` (parse a sample, answer a constant): the ceiling
+    uvicorn + FastAPI give on this machine right now."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "benchmarks.trivial_app:app",
+                             "--host", "127.0.0.1", "--port", str(port), "--log-level",
+                             "warning", "--no-access-log"], cwd=ROOT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    url = f"http://127.0.0.1:{port}"
+
+    def up() -> bool:
+        try:
+            return httpx.post(url + "/sessions/a/samples", json=sample_bodies(1, 0)[0]).is_success
+        except httpx.TransportError:
+            return False
+
+    try:
+        wait_for(up, timeout=60.0, what="the baseline app")
+        body = json.dumps(sample_bodies(1, 0)[0])
+        with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
+            f.write(LUA % {"ids": '"a"', "bodies": "'" + body + "'"})
+        cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
+               "-s", f.name, url]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        os.unlink(f.name)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    return {"requests_per_s": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))}
+
+
 def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window: int) -> dict:
     import zenoh
 
@@ -221,6 +252,8 @@ def main(argv: list[str] | None = None) -> dict:
            "model": {"path": str(model), "note": model_note},
            "settings": {"EVAP_MICROBATCH_MS": a.microbatch_ms, "EVAP_THREADS": a.threads},
            "backends": {}}
+    print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...", file=sys.stderr)
+    out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads)
     for backend in backends:
         server = start_server(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
                               EVAP_ZENOH="on", EVAP_ZENOH_LISTEN=f"tcp/127.0.0.1:{free_port()}",
