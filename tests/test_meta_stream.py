@@ -135,4 +135,4 @@ def test_capacity_is_bounded_and_slots_are_reused(model_path):
     engine.close(s[1])
     again = engine.open()
     assert again.slot == s[1].slot and engine.n_open == 3
-    assert engine.cache.shape[2] == 3  # memory bounded by max_streams
+    assert engine.cache.shape[1] == 3  # memory bounded by max_streams

@@ -77,24 +77,33 @@ class CausalSelfAttention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)
         return self.proj(y.transpose(1, 2).reshape(B, T, C)), k, v
 
-    def step(self, x: torch.Tensor, k_cache: torch.Tensor, v_cache: torch.Tensor,
-             slots: torch.Tensor, pos: torch.Tensor, n_keys: int):
+    def step(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
+             pos: torch.Tensor, n_keys: int) -> torch.Tensor:
         """One new token per stream.
 
-        x (B, 1, d); k_cache, v_cache (S, n_ctx, H, dh) for all streams (written in place at
-        ``[slots, pos]``); slots, pos (B,) long; n_keys = max(pos) + 1 keys are read.
+        x (B, d); cache (S, n_ctx, 2, H, dh): this layer's keys and values of every stream,
+        written in place at ``[slots, pos]``; slots, pos (B,) long; the first n_keys =
+        max(pos) + 1 positions are read. (Per-call cost is dominated by the number of
+        operations, so keys and values travel together and a lone stream reads its cache as
+        a view, without a mask.)
         """
-        B, _, C = x.shape
-        q, k, v = self._heads(x)  # (B, H, 1, dh)
-        k_cache[slots, pos] = k[:, :, 0]
-        v_cache[slots, pos] = v[:, :, 0]
-        keys = k_cache[slots, :n_keys].transpose(1, 2)  # (B, H, n_keys, dh)
-        values = v_cache[slots, :n_keys].transpose(1, 2)
-        att = (q @ keys.transpose(-2, -1)) * (1.0 / math.sqrt(self.d_head))  # (B, H, 1, n_keys)
-        future = torch.arange(n_keys, device=x.device)[None, :] > pos[:, None]  # (B, n_keys)
-        att = att.masked_fill(future[:, None, None, :], float("-inf")).softmax(dim=-1)
-        y = att @ values  # (B, H, 1, dh)
-        return self.proj(y.transpose(1, 2).reshape(B, 1, C))
+        B, C = x.shape
+        qkv = self.qkv(x)  # (B, 3C)
+        q = qkv[:, :C].view(B, self.n_head, 1, self.d_head)  # (B, H, 1, dh)
+        kv_new = qkv[:, C:].view(B, 2, self.n_head, self.d_head)
+        if B == 1:
+            s = int(slots[0].item())
+            cache[s, n_keys - 1] = kv_new[0]
+            kv = cache[s, :n_keys].unsqueeze(0)  # (1, n_keys, 2, H, dh), a view
+            mask: torch.Tensor | None = None
+        else:
+            cache[slots, pos] = kv_new
+            kv = cache[slots, :n_keys]  # (B, n_keys, 2, H, dh)
+            mask = (torch.arange(n_keys, device=x.device)[None, :] <= pos[:, None])[:, None, None]
+        keys = kv[:, :, 0].transpose(1, 2)  # (B, H, n_keys, dh)
+        values = kv[:, :, 1].transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)  # (B, H, 1, dh)
+        return self.proj(y.reshape(B, C))
 
 
 class MLP(nn.Module):
@@ -121,9 +130,9 @@ class Block(nn.Module):
         x = x + a
         return x + self.mlp(self.ln_2(x)), k, v
 
-    def step(self, x: torch.Tensor, k_cache: torch.Tensor, v_cache: torch.Tensor,
-             slots: torch.Tensor, pos: torch.Tensor, n_keys: int) -> torch.Tensor:
-        x = x + self.attn.step(self.ln_1(x), k_cache, v_cache, slots, pos, n_keys)
+    def step(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
+             pos: torch.Tensor, n_keys: int) -> torch.Tensor:
+        x = x + self.attn.step(self.ln_1(x), cache, slots, pos, n_keys)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -182,16 +191,19 @@ class MetaFilter(nn.Module):
 
     def forward_normalised(self, z: torch.Tensor):
         """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x)."""
-        h, _ = self._encode(z)
+        h, _ = self._encode(z, False)
         return self._outputs(h, z)
 
-    def _encode(self, z: torch.Tensor):
+    def _encode(self, z: torch.Tensor, keep_kv: bool):
+        """Final-layer features (B, T, d) and, if asked, each layer's (B, T, 2, H, dh) keys and
+        values in the cache layout."""
         B, T, _ = z.shape
         h = self.wte(z) + self.wpe(torch.arange(T, device=z.device))  # (B, T, d)
         kv: list[torch.Tensor] = []
         for block in self.blocks:
             h, k, v = block(h)
-            kv.append(torch.stack([k, v]))  # (2, B, H, T, dh)
+            if keep_kv:
+                kv.append(torch.stack([k.transpose(1, 2), v.transpose(1, 2)], dim=2))
         return h, kv
 
     def _denormalise(self, mean: torch.Tensor, log_var: torch.Tensor):
@@ -208,37 +220,36 @@ class MetaFilter(nn.Module):
 
     @torch.jit.export
     def new_cache(self, n_slots: int) -> torch.Tensor:
-        """An empty KV cache for ``n_slots`` streams: (n_layer, 2, n_slots, n_ctx, H, dh)."""
-        return torch.zeros(self.n_layer, 2, n_slots, self.n_ctx, self.n_head, self.d_head,
+        """An empty KV cache for ``n_slots`` streams: (n_layer, n_slots, n_ctx, 2, H, dh)."""
+        return torch.zeros(self.n_layer, n_slots, self.n_ctx, 2, self.n_head, self.d_head,
                            dtype=self.in_mean.dtype, device=self.in_mean.device)
 
     @torch.jit.export
     def prefill(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor):
-        """Encode windows w (B, T, 3) raw into ``cache[:, :, slots, :T]``.
+        """Encode windows w (B, T, 3) raw into ``cache[:, slots, :T]``.
 
         Returns the estimates at every position, as ``forward`` does: (B, T, n_x) twice.
         """
         z = self.normalise(w)
         T = z.shape[1]
-        h, kv = self._encode(z)
+        h, kv = self._encode(z, True)
         for layer in range(self.n_layer):
-            cache[layer, 0, slots, :T] = kv[layer][0].transpose(1, 2)  # keys (B, T, H, dh)
-            cache[layer, 1, slots, :T] = kv[layer][1].transpose(1, 2)  # values
+            cache[layer, slots, :T] = kv[layer]
         return self._denormalise(*self._outputs(h, z))
 
     @torch.jit.export
     def step(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor):
         """Append one raw sample w (B, 3) per stream at position ``pos`` (B,) of its slot.
 
-        Stream b attends to positions 0..pos[b] of ``cache[:, :, slots[b]]``, which must hold
+        Stream b attends to positions 0..pos[b] of ``cache[:, slots[b]]``, which must hold
         that stream's earlier samples (pos[b] < n_ctx). Returns x_hat, x_std (B, n_x).
         """
-        z = self.normalise(w)[:, None, :]  # (B, 1, 3)
-        h = self.wte(z) + self.wpe(pos)[:, None, :]  # (B, 1, d)
+        z = self.normalise(w)  # (B, 3)
+        h = self.wte(z) + self.wpe(pos)  # (B, d)
         n_keys = int(pos.max().item()) + 1
         for layer, block in enumerate(self.blocks):
-            h = block.step(h, cache[layer, 0], cache[layer, 1], slots, pos, n_keys)
-        mean, log_var = self._outputs(h[:, 0], z[:, 0])
+            h = block.step(h, cache[layer], slots, pos, n_keys)
+        mean, log_var = self._outputs(h, z)
         return self._denormalise(mean, log_var)
 
 

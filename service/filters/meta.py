@@ -95,7 +95,7 @@ class MetaFilterEngine:
         """Enlarge the cache to ``capacity`` slots (doubling, so amortised O(1) per stream)."""
         with torch.inference_mode():
             extra = self.model.new_cache(capacity - self._capacity)
-            self.cache = torch.cat([self.cache, extra], dim=2)
+            self.cache = torch.cat([self.cache, extra], dim=1)
         self._free.extend(range(capacity - 1, self._capacity - 1, -1))
         self._capacity = capacity
 
@@ -120,37 +120,43 @@ class MetaFilterEngine:
         """Advance each stream by one sample in one batched call.
 
         u (B, 2), y (B, 1); streams distinct and open. Result i is the stream's
-        :class:`Estimate`, or the exception for that stream (``ValueError`` for a bad sample,
-        ``FloatingPointError`` for a non-finite estimate); a stream with an exception is left
-        exactly as it was.
+        :class:`Estimate`, or the exception for that stream (``ValueError`` for a non-finite
+        sample or a closed stream, ``FloatingPointError`` for a non-finite estimate); a
+        stream with an exception is left exactly as it was. Arrays of the wrong shape raise
+        ``ValueError`` for the whole call.
         """
-        if len({id(s) for s in streams}) != len(streams):
+        n = len(streams)
+        if n > 1 and len({id(s) for s in streams}) != n:
             raise ValueError("step_many takes each stream at most once per call")
-        results: list = [None] * len(streams)
-        tokens = np.zeros((len(streams), 3))
+        u = np.asarray(u, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if u.shape != (n, 2) or y.shape != (n, 1):
+            raise ValueError(f"expected u of shape ({n}, 2) and y of shape ({n}, 1) "
+                             f"(a sample is u of length 2 and y of length 1), got {u.shape} "
+                             f"and {y.shape}")
+        tokens = np.concatenate([u, y], axis=1)  # (B, 3) raw
+        finite = np.isfinite(tokens).all(axis=1)
+        results: list = [None] * n
         extend, refill = [], []
-        for i, (s, ui, yi) in enumerate(zip(streams, u, y, strict=True)):
+        for i, s in enumerate(streams):
             if not s.open:
                 results[i] = ValueError("stream is closed")
-                continue
-            try:
-                tokens[i] = _check_sample(ui, yi)
-            except ValueError as e:
-                results[i] = e
-                continue
-            (refill if s.pos == self.n_ctx else extend).append(i)
+            elif not finite[i]:
+                results[i] = ValueError("u and y must be finite numbers")
+            else:
+                (refill if s.pos == self.n_ctx else extend).append(i)
         with torch.inference_mode():
             if extend:
+                slots = torch.from_numpy(np.array([streams[i].slot for i in extend]))
+                pos = torch.from_numpy(np.array([streams[i].pos for i in extend]))
                 w = torch.from_numpy(tokens[extend]).float()
-                slots = torch.tensor([streams[i].slot for i in extend])
-                pos = torch.tensor([streams[i].pos for i in extend])
                 mean, std = self.model.step(w, self.cache, slots, pos)
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             if refill:
                 # Re-anchor: the latest half window (previous samples + the new one) at 0..h-1.
                 w = np.stack([np.vstack([streams[i].recent(self.half - 1), tokens[i]])
                               for i in refill])
-                slots = torch.tensor([streams[i].slot for i in refill])
+                slots = torch.from_numpy(np.array([streams[i].slot for i in refill]))
                 mean, std = self.model.prefill(torch.from_numpy(w).float(), self.cache, slots)
                 self._commit(streams, refill, tokens, mean[:, -1], std[:, -1], results,
                              new_pos=self.half)
@@ -158,15 +164,16 @@ class MetaFilterEngine:
 
     def _commit(self, streams, rows, tokens, mean, std, results, new_pos) -> None:
         mean, std = mean.double().numpy(), std.double().numpy()
+        ok = np.isfinite(mean).all(axis=1) & np.isfinite(std).all(axis=1)
         for j, i in enumerate(rows):
             s = streams[i]
-            if not (np.isfinite(mean[j]).all() and np.isfinite(std[j]).all()):
+            if not ok[j]:
                 # Not committed: pos and history stay, so the slot data written is never read.
                 results[i] = FloatingPointError(f"non-finite estimate at k={s.n_seen}")
                 continue
             s.history[s.n_seen % self.n_ctx] = tokens[i]
             s.pos = new_pos if new_pos is not None else s.pos + 1
-            results[i] = Estimate(k=s.n_seen, x_hat=mean[j].copy(), x_std=std[j].copy())
+            results[i] = Estimate(k=s.n_seen, x_hat=mean[j], x_std=std[j])
             s.n_seen += 1
 
     def window_of(self, stream: MetaStream) -> np.ndarray:
