@@ -9,7 +9,7 @@ import torch
 from service.filters.meta import MetaFilterEngine
 from training.export import read_meta
 from training.model import MetaFilter, ModelConfig
-from training.train import TrainConfig, learning_rate, parse_args, train
+from training.train import TrainConfig, export_checkpoint, learning_rate, parse_args, train
 
 
 def tiny(tmp_path, **kw) -> TrainConfig:
@@ -28,9 +28,16 @@ def test_validation_loss_falls_and_export_is_usable(tmp_path):
     assert meta["config"] == dataclasses.asdict(ModelConfig(n_layer=2, n_head=2, d_model=16,
                                                             n_ctx=64))
     assert meta["training"]["iters"] == 60
-    # The y skip makes the untrained P2 estimate the measurement itself: check on the export.
     engine = MetaFilterEngine(tmp_path / "m.pt")
     assert engine.n_ctx == 64
+    # The checkpoint exports to the same model (the path for interrupted runs).
+    again = export_checkpoint(tmp_path / "run" / "ckpt.pt", tmp_path / "again.pt")
+    assert again["iters"] == 60 and again["history"] == hist
+    w = np.random.default_rng(0).normal([191.7, 215.9, 47.5], [20, 20, 15], size=(2, 30, 3))
+    a = engine.forward(w)
+    b = MetaFilterEngine(tmp_path / "again.pt").forward(w)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
 
 
 def test_resume_continues_where_it_stopped(tmp_path):

@@ -94,3 +94,24 @@ def read_meta(path: str | os.PathLike) -> dict:
     extra = {"meta.json": ""}
     torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
     return json.loads(extra["meta.json"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    from training.train import export_checkpoint
+
+    ap = argparse.ArgumentParser(
+        prog="python -m training.export",
+        description="Export a training checkpoint (python -m training.train --out DIR writes "
+                    "DIR/ckpt.pt) as a TorchScript model with its metadata inside.")
+    ap.add_argument("--checkpoint", required=True, help="path to ckpt.pt")
+    ap.add_argument("--out", required=True, help="the .pt file to write")
+    args = ap.parse_args(argv)
+    summary = export_checkpoint(args.checkpoint, args.out)
+    print(json.dumps({"out": args.out, "iters": summary["iters"],
+                      "final_val": summary["final_val"]}))
+
+
+if __name__ == "__main__":
+    main()

@@ -266,18 +266,36 @@ def train(cfg: TrainConfig) -> dict:
         if last:
             break
     bar.close()
-    summary = {
-        "preset": cfg.preset, "iters": it + 1, "batch_size": cfg.batch_size,
-        "wall_time_s": round(elapsed0 + time.time() - t0, 1), "device": str(device),
+    summary = training_summary(cfg, model, it + 1, elapsed0 + time.time() - t0, history, device)
+    path = Path(cfg.export) if cfg.export else out / "meta_filter.pt"
+    export(model, mcfg, path, summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    tqdm.write(f"exported {path}")
+    return summary
+
+
+def training_summary(cfg: TrainConfig, model: MetaFilter, iters: int, wall_time_s: float,
+                     history: list, device) -> dict:
+    """What the exported model says about its training (``meta.json["training"]``)."""
+    return {
+        "preset": cfg.preset, "iters": iters, "batch_size": cfg.batch_size,
+        "wall_time_s": round(wall_time_s, 1), "device": str(device),
         "threads": cfg.threads, "n_params": count_parameters(model), "target": cfg.target,
         "seed": cfg.seed, "val_seed": cfg.val_seed,
         "final_val": history[-1] if history else None, "history": history,
         "train_config": dataclasses.asdict(cfg), "torch": torch.__version__,
     }
-    path = Path(cfg.export) if cfg.export else out / "meta_filter.pt"
-    export(model, mcfg, path, summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    tqdm.write(f"exported {path}")
+
+
+def export_checkpoint(ckpt: str | os.PathLike, path: str | os.PathLike) -> dict:
+    """Export the model of a checkpoint (e.g. of an interrupted run) with its summary."""
+    ck = load_checkpoint(Path(os.path.expanduser(str(ckpt))))
+    cfg = TrainConfig(**ck["cfg"])
+    model = MetaFilter(cfg.model_config())
+    model.load_state_dict(ck["model"])
+    summary = training_summary(cfg, model, ck["iter"], ck["elapsed"], ck["history"],
+                               ck["cfg"]["device"])
+    export(model, cfg.model_config(), path, summary)
     return summary
 
 
