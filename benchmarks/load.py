@@ -273,6 +273,7 @@ def main(argv: list[str] | None = None) -> dict:
     text = json.dumps(out, indent=2)
     print(text)
     if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(text + "\n")
     return out
 

@@ -103,6 +103,7 @@ def main() -> None:
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")
 
 

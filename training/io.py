@@ -35,6 +35,7 @@ from __future__ import annotations
 import os
 import zipfile
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 
@@ -136,6 +137,7 @@ def save_experiments(path: str | os.PathLike, sets: Mapping) -> dict[str, np.nda
     full.setdefault("Ts", plant.TS)
     full = {k: (v.detach().cpu().numpy() if hasattr(v, "detach") else v) for k, v in full.items()}
     out = validate(full)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as f:  # a file object, so numpy does not append ".npz"
         np.savez(f, **out)
     return out
