@@ -53,6 +53,7 @@ def export(model: MetaFilter, cfg: ModelConfig, path: str | os.PathLike,
     with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
         tmp = Path(f.name)
     torch.jit.save(scripted, str(tmp), _extra_files={"meta.json": meta})
+    tmp.chmod(0o644)  # NamedTemporaryFile makes it private; the model is meant to be read
     tmp.replace(path)
     return path
 
