@@ -64,11 +64,11 @@ def export_untrained(path: str | os.PathLike, preset: str = "tiny", seed: int = 
     cfg = PRESETS[preset]
     model = MetaFilter(cfg)
     set_normalisation(model, default_normalisation())
-    nn_init_head(model, seed)
+    randomise_state_head(model, seed)
     return export(model, cfg, path, {"untrained": True, "seed": seed})
 
 
-def nn_init_head(model: MetaFilter, seed: int) -> None:
+def randomise_state_head(model: MetaFilter, seed: int) -> None:
     """Give the zero-initialised state head random weights, so outputs depend on the input."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
