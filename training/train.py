@@ -143,7 +143,7 @@ def state_weights(model: MetaFilter, cfg: TrainConfig) -> torch.Tensor:
 
 
 def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.Tensor):
-    """(total, mse, nll) in normalised units for raw windows w and target states x.
+    """(total, mse, nll, normalised mean) for raw windows w and target states x.
 
     mse is weighted per state by ``weights`` (n_x,); the NLL is not (it only fits the
     variance head, whose own scale absorbs any weight)."""
@@ -153,7 +153,7 @@ def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.T
     mse = ((mean - x_n).pow(2) * weights).mean()
     err2 = (mean.detach() - x_n).pow(2)
     nll = 0.5 * (log_var + err2 * torch.exp(-log_var)).mean()
-    return mse + nll, mse, nll
+    return mse + nll, mse, nll, mean
 
 
 def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
@@ -178,8 +178,8 @@ def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, device,
     n = 0
     for i in range(0, len(w), 32):
         wb, xb = w[i:i + 32].to(device), x[i:i + 32].to(device)
-        t, m, l_ = losses(model, wb, xb, weights)
-        x_hat, _ = model(wb)
+        t, m, l_, mean = losses(model, wb, xb, weights)
+        x_hat = mean * model.x_std + model.x_mean  # raw units, from the same forward pass
         b = len(wb)
         tot, mse, nll = tot + t.item() * b, mse + m.item() * b, nll + l_.item() * b
         sq += (x_hat - xb).pow(2).mean(dim=(0, 1)).cpu() * b
@@ -248,7 +248,7 @@ def train(cfg: TrainConfig) -> dict:
         w, x = stream.next(cfg.batch_size)
         w, x = w.to(device), x.to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            loss, mse, _ = losses(model, w, x, weights)
+            loss, mse, _, _ = losses(model, w, x, weights)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +45,7 @@ class MetaStream:
     history: np.ndarray  # (n_ctx, 3) ring buffer of raw (u1, u2, y)
     n_seen: int = 0  # samples consumed so far (the next one is k = n_seen)
     pos: int = 0  # samples in the current window, i.e. cache positions in use
-    open: bool = field(default=True)
+    open: bool = True
 
     def recent(self, m: int) -> np.ndarray:
         """The latest m samples (m <= min(n_seen, n_ctx)), oldest first: (m, 3)."""
@@ -175,10 +175,6 @@ class MetaFilterEngine:
             s.pos = new_pos if new_pos is not None else s.pos + 1
             results[i] = Estimate(k=s.n_seen, x_hat=mean[j], x_std=std[j])
             s.n_seen += 1
-
-    def window_of(self, stream: MetaStream) -> np.ndarray:
-        """The raw samples of the stream's current window, oldest first: (pos, 3)."""
-        return stream.recent(stream.pos)
 
     def forward(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model on whole windows w (B, T, 3) raw, T <= n_ctx -> x_hat, x_std (B, T, 2)."""
