@@ -4,8 +4,8 @@
 
 Backends: the paper's deployment (``meta_filter_full_window``: the whole sliding window
 recomputed at every sample), the service's streaming path (``meta_filter``: KV cache,
-re-anchored every n_ctx/2 samples), and the EKFs (oracle, augmented, nominal). Each step
-call is timed alone with ``perf_counter_ns``; torch runs on one thread.
+rebuilt whenever it fills, see ``service.filters.meta``), and the EKFs (oracle, augmented,
+nominal). Each step call is timed alone with ``perf_counter_ns``; torch runs on one thread.
 
 The experiment is ``--instance`` of ``--test-set`` (SPEC 4 file; it must have at least
 ``--steps`` samples), or, without a set, one simulated instance of the nominal plant.

@@ -18,9 +18,11 @@ from training.export import export_untrained
 from training.simulate import sample_instances
 
 
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    return export_untrained(tmp_path_factory.mktemp("m") / "tiny.pt", preset="tiny", seed=3)
+@pytest.fixture(scope="module", params=[16, 0], ids=["anchor16", "anchor0"])
+def model_path(tmp_path_factory, request):
+    """Tiny models with a kept prefix of 16 samples (the preset) and without one."""
+    return export_untrained(tmp_path_factory.mktemp("m") / "tiny.pt", preset="tiny", seed=3,
+                            anchor=request.param)
 
 
 @pytest.fixture(scope="module")
@@ -30,13 +32,16 @@ def streams():
     return torch.cat([d["u"], d["y"]], dim=-1).numpy()
 
 
-def anchors(T: int, n_ctx: int) -> list[int]:
-    """The documented window rule, written independently of the engine: the window start a(k)."""
-    a, out = 0, []
+def windows(T: int, n_ctx: int, anchor: int) -> list[tuple[list[int], int | None]]:
+    """The documented window rule, written independently of the engine: for each k, the
+    sample indices of its window and the window's gap position (None: no gap)."""
+    keep = (n_ctx - anchor) // 2
+    start, gapped, out = 0, False, []
     for k in range(T):
-        if k - a + 1 > n_ctx:
-            a = k - n_ctx // 2 + 1
-        out.append(a)
+        if (anchor if gapped else 0) + k - start + 1 > n_ctx:
+            start, gapped = k - keep + 1, anchor > 0
+        prefix = list(range(anchor)) if gapped else []
+        out.append((prefix + list(range(start, k + 1)), anchor if gapped else None))
     return out
 
 
@@ -61,14 +66,22 @@ def test_streaming_equals_forward_on_its_window_across_refills(model_path, strea
     engine = MetaFilterEngine(model_path)
     n_ctx, w = engine.n_ctx, streams[0]
     f = MetaFilter(engine)
-    a = anchors(len(w), n_ctx)
-    assert len(set(a)) > 4  # the stream crosses several re-anchorings
+    win = windows(len(w), n_ctx, engine.anchor)
+    rebuilds = sum(len(win[k][0]) < len(win[k - 1][0]) for k in range(1, len(w)))
+    assert rebuilds > 4
+    gap_matters = False
     for k in range(len(w)):
         est = f.step(w[k, :2], w[k, 2:])
-        ref_mean, ref_std = engine.forward(w[None, a[k]:k + 1])
+        idx, gap_at = win[k]
+        assert len(idx) <= n_ctx
+        ref_mean, ref_std = engine.forward(w[None, idx], gap_at)
+        if gap_at is not None:  # the gap embedding changes the estimate: the test can fail
+            plain, _ = engine.forward(w[None, idx])
+            gap_matters |= bool(np.abs(plain[0, -1] - ref_mean[0, -1]).max() > 1e-3)
         assert est.k == k
         np.testing.assert_allclose(est.x_hat, ref_mean[0, -1], atol=1e-5, rtol=0)
         np.testing.assert_allclose(est.x_std, ref_std[0, -1], atol=1e-5, rtol=1e-5)
+    assert gap_matters == (engine.anchor > 0)
 
 
 def test_batched_streams_of_different_lengths_equal_each_alone(model_path, streams):

@@ -9,7 +9,14 @@ import torch
 from service.filters.meta import MetaFilterEngine
 from training.export import read_meta
 from training.model import MetaFilter, ModelConfig
-from training.train import TrainConfig, export_checkpoint, learning_rate, parse_args, train
+from training.train import (
+    TrainConfig,
+    WindowStream,
+    export_checkpoint,
+    learning_rate,
+    parse_args,
+    train,
+)
 
 
 def tiny(tmp_path, **kw) -> TrainConfig:
@@ -26,7 +33,7 @@ def test_validation_loss_falls_and_export_is_usable(tmp_path):
     assert hist[-1]["loss"] < hist[0]["loss"] - 0.02
     meta = read_meta(tmp_path / "m.pt")
     assert meta["config"] == dataclasses.asdict(ModelConfig(n_layer=2, n_head=2, d_model=16,
-                                                            n_ctx=64))
+                                                            n_ctx=64, anchor=16))
     assert meta["training"]["iters"] == 60
     engine = MetaFilterEngine(tmp_path / "m.pt")
     assert engine.n_ctx == 64
@@ -38,6 +45,38 @@ def test_validation_loss_falls_and_export_is_usable(tmp_path):
     b = MetaFilterEngine(tmp_path / "again.pt").forward(w)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_training_windows_are_from_the_start_mid_trajectory_or_anchored(tmp_path):
+    """Each window is located in its pool trajectory, independently of how it was cut."""
+    cfg = tiny(tmp_path, pool_size=16)
+    n_ctx, anchor = 64, 16
+    stream = WindowStream(cfg, n_ctx, anchor, torch.Generator().manual_seed(5))
+    kinds = {"start": 0, "mid": 0, "anchored": 0}
+    for _ in range(20):
+        w, x, gap_at = stream.next(16)
+        pool_w, pool_x = stream.pool["w"], stream.pool["x"]
+        for b in range(len(w)):
+            # where the window's last sample lies in the pool (samples are continuous draws)
+            row, end = (torch.nonzero((pool_w == w[b, -1]).all(dim=-1))[0]).tolist()
+            traj, g = pool_w[row], int(gap_at[b])
+            if g == n_ctx:  # plain: one contiguous run
+                s0 = end - n_ctx + 1
+                assert torch.equal(traj[s0:end + 1], w[b])
+                assert torch.equal(pool_x[row, s0:end + 1], x[b])
+                kinds["start" if s0 == 0 else "mid"] += 1
+            else:  # anchored: the trajectory's start, then a later contiguous run
+                assert g == anchor
+                s1 = end - (n_ctx - anchor) + 1
+                assert s1 > anchor  # a real gap
+                assert torch.equal(traj[:anchor], w[b, :anchor])
+                assert torch.equal(traj[s1:end + 1], w[b, anchor:])
+                assert torch.equal(pool_x[row, :anchor], x[b, :anchor])
+                assert torch.equal(pool_x[row, s1:end + 1], x[b, anchor:])
+                kinds["anchored"] += 1
+    n = sum(kinds.values())
+    assert abs(kinds["start"] / n - cfg.p_start) < 0.08
+    assert abs(kinds["anchored"] / n - cfg.p_anchor) < 0.08
 
 
 def test_resume_continues_where_it_stopped(tmp_path):

@@ -1,13 +1,15 @@
 """TorchScript export of the meta-filter, with its metadata as JSON inside the file (SPEC 4).
 
-The exported file needs nothing but ``torch.jit.load``: methods ``forward(w)``,
-``new_cache(n)``, ``prefill(w, cache, slots)`` and ``step(w, cache, slots, pos)`` (see
-:mod:`training.model`), all on *raw* ``(u1, u2, y)`` samples, and ``meta.json`` with the
+The exported file needs nothing but ``torch.jit.load``: methods ``forward(w, gap_at)``,
+``new_cache(n)``, ``prefill(w, cache, slots, gap_at)`` and ``step(w, cache, slots, pos,
+after_gap)`` (see :mod:`training.model`; the gap arguments are optional), all on *raw*
+``(u1, u2, y)`` samples, and ``meta.json`` with the
 configuration, normalisation constants, names, window scheme and training summary.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -18,11 +20,21 @@ import torch
 from service import plant
 from training.model import PRESETS, MetaFilter, ModelConfig
 
-WINDOW_SCHEME = (
-    "re-anchored KV cache: samples 0..k while k < n_ctx; when the cache is full the last "
-    "n_ctx/2 samples are re-encoded at positions 0..n_ctx/2-1 and streaming continues, so the "
-    "window holds between n_ctx/2 and n_ctx of the latest samples"
-)
+
+def window_scheme(cfg: ModelConfig) -> str:
+    """The streaming window of service.filters.meta, in words, for ``meta.json``."""
+    keep = (cfg.n_ctx - cfg.anchor) // 2
+    if cfg.anchor == 0:
+        return ("re-anchored KV cache: samples 0..k while k < n_ctx; when the cache is full the "
+                f"last {keep} samples are re-encoded at positions 0..{keep - 1} and streaming "
+                f"continues, so the window holds between {keep} and {cfg.n_ctx} of the latest "
+                "samples")
+    return (f"anchored KV cache: samples 0..k while k < n_ctx = {cfg.n_ctx}; when the cache is "
+            f"full the window is rebuilt as the stream's first {cfg.anchor} samples, then (gap "
+            f"embedding on, forward(w, gap_at={cfg.anchor})) the latest {keep} samples, "
+            "re-encoded in one pass, and streaming continues; so a long stream's window is its "
+            f"first {cfg.anchor} samples and between {keep} and {cfg.n_ctx - cfg.anchor} of its "
+            "latest")
 
 
 def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None) -> dict:
@@ -37,7 +49,7 @@ def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None)
             "x_mean": model.x_mean.tolist(), "x_std": model.x_std.tolist(),
         },
         "io": "forward(w: (B,T,3) raw u1,u2,y) -> (x_hat (B,T,2), x_std (B,T,2)) raw units",
-        "window_scheme": WINDOW_SCHEME,
+        "window_scheme": window_scheme(cfg),
         "training": summary or {},
     }
 
@@ -58,10 +70,12 @@ def export(model: MetaFilter, cfg: ModelConfig, path: str | os.PathLike,
     return path
 
 
-def export_untrained(path: str | os.PathLike, preset: str = "tiny", seed: int = 0) -> Path:
-    """An untrained model with the class's normalisation: for tests of the plumbing only."""
+def export_untrained(path: str | os.PathLike, preset: str = "tiny", seed: int = 0,
+                     **overrides) -> Path:
+    """An untrained model with the class's normalisation: for tests of the plumbing only.
+    ``overrides`` replace fields of the preset's config (e.g. ``anchor=0``)."""
     torch.manual_seed(seed)
-    cfg = PRESETS[preset]
+    cfg = dataclasses.replace(PRESETS[preset], **overrides)
     model = MetaFilter(cfg)
     set_normalisation(model, default_normalisation())
     randomise_state_head(model, seed)

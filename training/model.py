@@ -39,15 +39,20 @@ class ModelConfig:
     measured_state: int = 1  # index in x of the state that y measures (P2)
     y_skip: bool = True  # estimate the measured state as y + learned correction
     dropout: float = 0.0  # data is endless: no dropout by default
+    # Streaming window (see service.filters.meta): once a stream outgrows n_ctx, its first
+    # ``anchor`` samples stay in the window and the latest samples follow them, marked by the
+    # gap embedding. The start of a stream is what pins the hidden state down (the transient
+    # from x0 near x_s); a window of recent samples alone forgets it. 0 = no kept prefix.
+    anchor: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 PRESETS: dict[str, ModelConfig] = {
-    "paper": ModelConfig(),  # 12 layers, 4 heads, d = 128: about 2.4M parameters
-    "cpu": ModelConfig(n_layer=4, n_head=4, d_model=64),
-    "tiny": ModelConfig(n_layer=2, n_head=2, d_model=16, n_ctx=64),  # tests
+    "paper": ModelConfig(anchor=125),  # 12 layers, 4 heads, d = 128: about 2.4M parameters
+    "cpu": ModelConfig(n_layer=4, n_head=4, d_model=64, anchor=125),
+    "tiny": ModelConfig(n_layer=2, n_head=2, d_model=16, n_ctx=64, anchor=16),  # tests
 }
 
 
@@ -154,6 +159,8 @@ class MetaFilter(nn.Module):
         n_in = cfg.n_u + cfg.n_y
         self.wte = nn.Linear(n_in, cfg.d_model)
         self.wpe = nn.Embedding(cfg.n_ctx, cfg.d_model)
+        # Added to every token that follows a gap (the samples after the kept prefix).
+        self.wge = nn.Parameter(torch.zeros(cfg.d_model))
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, cfg.n_x)
@@ -177,6 +184,7 @@ class MetaFilter(nn.Module):
             elif name.endswith("bias"):
                 nn.init.zeros_(p)
         nn.init.zeros_(self.head.weight)  # start from the mean state (and y for P2)
+        nn.init.normal_(self.wge, 0.0, 0.02)  # the scale of the position embedding
 
     # -- normalised core (used by the trainer) ---------------------------------------------
     def normalise(self, w: torch.Tensor) -> torch.Tensor:
@@ -189,16 +197,23 @@ class MetaFilter(nn.Module):
         log_var = self.var_head(h.detach()).clamp(-12.0, 8.0)
         return mean, log_var
 
-    def forward_normalised(self, z: torch.Tensor):
-        """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x)."""
-        h, _ = self._encode(z, False)
+    def forward_normalised(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
+        """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x).
+
+        gap_at (B,) long, optional: window b has a gap before position gap_at[b] (samples
+        from there on are not contiguous with the ones before); T or more means no gap."""
+        h, _ = self._encode(z, False, gap_at)
         return self._outputs(h, z)
 
-    def _encode(self, z: torch.Tensor, keep_kv: bool):
+    def _encode(self, z: torch.Tensor, keep_kv: bool, gap_at: torch.Tensor | None):
         """Final-layer features (B, T, d) and, if asked, each layer's (B, T, 2, H, dh) keys and
         values in the cache layout."""
         B, T, _ = z.shape
-        h = self.wte(z) + self.wpe(torch.arange(T, device=z.device))  # (B, T, d)
+        t = torch.arange(T, device=z.device)
+        h = self.wte(z) + self.wpe(t)  # (B, T, d)
+        if gap_at is not None:
+            after = (t[None, :] >= gap_at[:, None]).to(h.dtype)  # (B, T)
+            h = h + after[:, :, None] * self.wge
         kv: list[torch.Tensor] = []
         for block in self.blocks:
             h, k, v = block(h)
@@ -210,13 +225,14 @@ class MetaFilter(nn.Module):
         return mean * self.x_std + self.x_mean, torch.exp(0.5 * log_var) * self.x_std
 
     # -- raw interface (exported) ----------------------------------------------------------
-    def forward(self, w: torch.Tensor):
+    def forward(self, w: torch.Tensor, gap_at: torch.Tensor | None = None):
         """w (B, T, 3) raw ``(u1, u2, y)``, T <= n_ctx -> x_hat, x_std (B, T, n_x) raw.
 
-        Position t of the output is the estimate from samples 0..t of the window.
+        Position t of the output is the estimate from samples 0..t of the window. gap_at
+        (B,) long, optional: see ``forward_normalised``.
         """
         z = self.normalise(w)
-        return self._denormalise(*self.forward_normalised(z))
+        return self._denormalise(*self.forward_normalised(z, gap_at))
 
     @torch.jit.export
     def new_cache(self, n_slots: int) -> torch.Tensor:
@@ -225,27 +241,34 @@ class MetaFilter(nn.Module):
                            dtype=self.in_mean.dtype, device=self.in_mean.device)
 
     @torch.jit.export
-    def prefill(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor):
+    def prefill(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
+                gap_at: torch.Tensor | None = None):
         """Encode windows w (B, T, 3) raw into ``cache[:, slots, :T]``.
 
-        Returns the estimates at every position, as ``forward`` does: (B, T, n_x) twice.
+        Returns the estimates at every position, as ``forward(w, gap_at)`` does: (B, T, n_x)
+        twice.
         """
         z = self.normalise(w)
         T = z.shape[1]
-        h, kv = self._encode(z, True)
+        h, kv = self._encode(z, True, gap_at)
         for layer in range(self.n_layer):
             cache[layer, slots, :T] = kv[layer]
         return self._denormalise(*self._outputs(h, z))
 
     @torch.jit.export
-    def step(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor):
+    def step(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor,
+             after_gap: torch.Tensor | None = None):
         """Append one raw sample w (B, 3) per stream at position ``pos`` (B,) of its slot.
 
         Stream b attends to positions 0..pos[b] of ``cache[:, slots[b]]``, which must hold
-        that stream's earlier samples (pos[b] < n_ctx). Returns x_hat, x_std (B, n_x).
+        that stream's earlier samples (pos[b] < n_ctx). after_gap (B,) bool, optional: the
+        sample follows a gap in its window (as ``gap_at <= pos`` in ``forward``). Returns
+        x_hat, x_std (B, n_x).
         """
         z = self.normalise(w)  # (B, 3)
         h = self.wte(z) + self.wpe(pos)  # (B, d)
+        if after_gap is not None:
+            h = h + after_gap.to(h.dtype)[:, None] * self.wge
         n_keys = int(pos.max().item()) + 1
         for layer, block in enumerate(self.blocks):
             h = block.step(h, cache[layer], slots, pos, n_keys)

@@ -4,11 +4,16 @@
         --export models/meta_filter.pt
 
 Batches are simulated on the fly (no fixed training set): a pool of trajectories twice as
-long as the context is simulated, windows of ``n_ctx`` samples are cut from it at random
-offsets (a share of them at sample 0, where the initial-state transient is), and the pool is
-renewed every few batches. The decoder is causal, so a window of ``n_ctx`` samples trains
-every window length 1..n_ctx from that offset: windows that start mid-trajectory, as in
-sliding-window deployment, are in distribution.
+long as the context is simulated, windows of ``n_ctx`` samples are cut from it and the pool
+is renewed every few batches. Windows are of three kinds, the ones deployment meets:
+
+* from sample 0 (``p_start``), where the initial-state transient is;
+* *anchored* (``p_anchor``, models with ``anchor`` > 0): the first ``anchor`` samples, then,
+  after a gap, ``n_ctx - anchor`` contiguous samples from later in the trajectory, as the
+  service's streaming window holds them once a stream outgrows n_ctx;
+* from a random mid-trajectory offset (the rest), as in the paper's sliding window.
+
+The decoder is causal, so a window of ``n_ctx`` samples trains every length 1..n_ctx of it.
 
 Loss (normalised units): MSE of the state head on the target state, plus a Gaussian NLL of
 the variance head on the detached error (the variance head reads detached features, so the
@@ -57,8 +62,10 @@ class TrainConfig:
     measured_loss_scale: float = 2.0**0.5  # 0 = class std for every state
     pool_size: int = 256  # trajectories per simulated pool
     pool_reuse: float = 2.0  # windows drawn per trajectory before the pool is renewed
-    p_start: float = 0.3  # share of windows that start at sample 0
-    val_size: int = 128
+    p_start: float = 0.45  # share of windows that start at sample 0
+    p_anchor: float = 0.4  # share of anchored windows (prefix, gap, later samples)
+    # the rest (0.15) start mid-trajectory, as the paper's sliding window sees them
+    val_size: int = 192  # a third each: from sample 0, mid-trajectory, anchored
     val_every: int = 500
     val_seed: int = 1_000_003  # distinct from training streams and from test sets
     seed: int = 0
@@ -85,8 +92,8 @@ class TrainConfig:
 class WindowStream:
     """Training windows cut from pools of freshly simulated trajectories."""
 
-    def __init__(self, cfg: TrainConfig, n_ctx: int, gen: torch.Generator):
-        self.cfg, self.n_ctx, self.gen = cfg, n_ctx, gen
+    def __init__(self, cfg: TrainConfig, n_ctx: int, anchor: int, gen: torch.Generator):
+        self.cfg, self.n_ctx, self.anchor, self.gen = cfg, n_ctx, anchor, gen
         self.traj_len = 2 * n_ctx
         self.pool: dict | None = None
         self.drawn = 0
@@ -97,28 +104,64 @@ class WindowStream:
                      "x": d[self.cfg.target].float()}
         self.drawn = 0
 
-    def next(self, B: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """A batch of raw windows (B, n_ctx, 3) and their target states (B, n_ctx, 2)."""
+    def next(self, B: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A batch of raw windows (B, n_ctx, 3), their target states (B, n_ctx, 2) and the
+        position of each window's gap (B,) (n_ctx: none)."""
         if self.pool is None or self.drawn >= self.cfg.pool_reuse * self.cfg.pool_size:
             self._renew()
         self.drawn += B
         idx = torch.randint(0, self.cfg.pool_size, (B,), generator=self.gen)
+        kind = torch.rand(B, generator=self.gen)
+        is_start = kind < self.cfg.p_start
+        is_anchored = (kind >= self.cfg.p_start) & (kind < self.cfg.p_start + self.cfg.p_anchor)
         off = torch.randint(1, self.traj_len - self.n_ctx + 1, (B,), generator=self.gen)
-        off[torch.rand(B, generator=self.gen) < self.cfg.p_start] = 0
-        cols = off[:, None] + torch.arange(self.n_ctx)  # (B, n_ctx)
+        off[is_start] = 0
+        cols, gap_at = window_columns(off, self.n_ctx, self.anchor, is_anchored, self.traj_len,
+                                      self.gen)
         rows = idx[:, None]
-        return self.pool["w"][rows, cols], self.pool["x"][rows, cols]
+        return self.pool["w"][rows, cols], self.pool["x"][rows, cols], gap_at
 
 
-def validation_set(cfg: TrainConfig, n_ctx: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Fixed windows: half from sample 0, half from mid-trajectory (offset n_ctx)."""
+def window_columns(off: torch.Tensor, n_ctx: int, anchor: int, anchored: torch.Tensor,
+                   traj_len: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample indices (B, n_ctx) of each window and its gap position (B,).
+
+    A plain window is ``off .. off + n_ctx - 1``; an anchored one (where ``anchored``, if
+    ``anchor`` > 0) is samples ``0 .. anchor - 1``, then ``s .. s + n_ctx - anchor - 1`` for a
+    random s > anchor, with its gap at position ``anchor``."""
+    B = len(off)
+    cols = off[:, None] + torch.arange(n_ctx)
+    gap_at = torch.full((B,), n_ctx, dtype=torch.long)
+    if anchor > 0 and bool(anchored.any()):
+        rest = n_ctx - anchor
+        s = torch.randint(anchor + 1, traj_len - rest + 1, (B,), generator=gen)
+        joined = torch.cat([torch.arange(anchor).expand(B, anchor),
+                            s[:, None] + torch.arange(rest)], dim=1)
+        cols = torch.where(anchored[:, None], joined, cols)
+        gap_at = torch.where(anchored, torch.full_like(gap_at, anchor), gap_at)
+    return cols, gap_at
+
+
+def validation_set(cfg: TrainConfig, n_ctx: int, anchor: int):
+    """Fixed windows (raw w, target x, gap_at): from sample 0, from mid-trajectory (offset
+    n_ctx), and, for models with an anchor, anchored (prefix, then samples from n_ctx on)."""
     d = sample_instances(cfg.val_size, 2 * n_ctx, torch.Generator().manual_seed(cfg.val_seed))
     w = torch.cat([d["u"], d["y"]], dim=-1).float()
     x = d[cfg.target].float()
-    half = cfg.val_size // 2
-    w = torch.cat([w[:half, :n_ctx], w[half:, n_ctx:]])
-    x = torch.cat([x[:half, :n_ctx], x[half:, n_ctx:]])
-    return w, x
+    n = cfg.val_size
+    kinds = 3 if anchor > 0 else 2
+    first, second = n // kinds, 2 * n // kinds
+    off = torch.full((n,), n_ctx, dtype=torch.long)
+    off[:first] = 0
+    anchored = torch.arange(n) >= second
+    cols = off[:, None] + torch.arange(n_ctx)
+    gap_at = torch.full((n,), n_ctx, dtype=torch.long)
+    if anchor > 0:
+        joined = torch.cat([torch.arange(anchor), n_ctx + torch.arange(n_ctx - anchor)])
+        cols[anchored] = joined
+        gap_at[anchored] = anchor
+    rows = torch.arange(n)[:, None]
+    return w[rows, cols], x[rows, cols], gap_at
 
 
 def measure_normalisation(seed: int = 99, n: int = 512, T: int = 1000) -> dict:
@@ -142,14 +185,16 @@ def state_weights(model: MetaFilter, cfg: TrainConfig) -> torch.Tensor:
     return weights
 
 
-def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.Tensor):
-    """(total, mse, nll, normalised mean) for raw windows w and target states x.
+def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.Tensor,
+           gap_at: torch.Tensor | None = None):
+    """(total, mse, nll, normalised mean) for raw windows w, target states x and the windows'
+    gap positions.
 
     mse is weighted per state by ``weights`` (n_x,); the NLL is not (it only fits the
     variance head, whose own scale absorbs any weight)."""
     z = model.normalise(w)
     x_n = (x - model.x_mean) / model.x_std
-    mean, log_var = model.forward_normalised(z)
+    mean, log_var = model.forward_normalised(z, gap_at)
     mse = ((mean - x_n).pow(2) * weights).mean()
     err2 = (mean.detach() - x_n).pow(2)
     nll = 0.5 * (log_var + err2 * torch.exp(-log_var)).mean()
@@ -171,14 +216,14 @@ def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
 
 
 @torch.no_grad()
-def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, device,
-                 weights: torch.Tensor) -> dict:
+def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, gap_at: torch.Tensor,
+                 device, weights: torch.Tensor) -> dict:
     model.eval()
     tot, mse, nll, sq = 0.0, 0.0, 0.0, torch.zeros(x.shape[-1])
     n = 0
     for i in range(0, len(w), 32):
-        wb, xb = w[i:i + 32].to(device), x[i:i + 32].to(device)
-        t, m, l_, mean = losses(model, wb, xb, weights)
+        wb, xb, gb = w[i:i + 32].to(device), x[i:i + 32].to(device), gap_at[i:i + 32].to(device)
+        t, m, l_, mean = losses(model, wb, xb, weights, gb)
         x_hat = mean * model.x_std + model.x_mean  # raw units, from the same forward pass
         b = len(wb)
         tot, mse, nll = tot + t.item() * b, mse + m.item() * b, nll + l_.item() * b
@@ -230,8 +275,8 @@ def train(cfg: TrainConfig) -> dict:
         opt.load_state_dict(ck["opt"])
         gen.set_state(ck["gen"])
         start_it, history, elapsed0 = ck["iter"], ck["history"], ck["elapsed"]
-    stream = WindowStream(cfg, mcfg.n_ctx, gen)
-    w_val, x_val = validation_set(cfg, mcfg.n_ctx)
+    stream = WindowStream(cfg, mcfg.n_ctx, mcfg.anchor, gen)
+    w_val, x_val, gap_val = validation_set(cfg, mcfg.n_ctx, mcfg.anchor)
     weights = state_weights(model, cfg).to(device)
     autocast = device.type == "cuda"
     t0 = time.time()
@@ -245,10 +290,10 @@ def train(cfg: TrainConfig) -> dict:
         lr = learning_rate(cfg, it, time_frac)
         for group in opt.param_groups:
             group["lr"] = lr
-        w, x = stream.next(cfg.batch_size)
-        w, x = w.to(device), x.to(device)
+        w, x, gap_at = stream.next(cfg.batch_size)
+        w, x, gap_at = w.to(device), x.to(device), gap_at.to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            loss, mse, _, _ = losses(model, w, x, weights)
+            loss, mse, _, _ = losses(model, w, x, weights, gap_at)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -256,7 +301,7 @@ def train(cfg: TrainConfig) -> dict:
         bar.set_postfix(loss=f"{loss.item():.4f}", mse=f"{mse.item():.4f}", lr=f"{lr:.1e}")
         last = it + 1 == cfg.iters or it + 1 == cfg.stop_at or time.time() > deadline
         if (it + 1) % cfg.val_every == 0 or last:
-            val = evaluate_val(model, w_val, x_val, device, weights)
+            val = evaluate_val(model, w_val, x_val, gap_val, device, weights)
             history.append({"iter": it + 1, "time_s": elapsed0 + time.time() - t0, **val})
             tqdm.write(json.dumps(history[-1]))
         if (it + 1) % cfg.ckpt_every == 0 or last:

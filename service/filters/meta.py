@@ -1,17 +1,21 @@
 """The meta-filter backend: a TorchScript model streamed with a shared, re-anchored KV cache.
 
-Window scheme (exact, documented in the model's ``meta.json``): stream sample k is
-estimated from the samples of the current *window*, which starts at an anchor ``a``:
+Window scheme (exact, documented in the model's ``meta.json``). Let ``N = n_ctx`` and
+``P = anchor`` (the model's kept prefix, ``config["anchor"]``; 0 for models without one).
+Stream sample k is estimated from the samples of its current *window*:
 
-* while ``k < n_ctx`` the anchor is 0: the window is samples 0..k, as in the paper;
-* when the window would exceed ``n_ctx`` samples, the anchor moves to ``k - n_ctx/2 + 1``:
-  the latest ``n_ctx/2`` samples (the new one included) are re-encoded in one pass at
-  positions 0..n_ctx/2-1 and streaming goes on one cached sample at a time.
+* while ``k < N`` the window is samples 0..k, as in the paper;
+* when the window would exceed N samples it is rebuilt: samples 0..P-1 (the start of the
+  stream, whose cached keys and values never change), then the latest ``(N - P) // 2``
+  samples (the new one included), marked by the model's gap embedding. That window is
+  re-encoded in one pass and streaming goes on one cached sample at a time.
 
-So after the first ``n_ctx`` samples the window holds between ``n_ctx/2`` and ``n_ctx`` of
-the latest samples, and each estimate equals the model's ``forward`` on exactly that window
-(tested to 1e-5). The paper's reference, a full recompute on the last ``n_ctx`` samples at
-every step, is :class:`FullWindowMetaFilter`.
+So once a stream is longer than N its window is the stream's first P samples followed by
+between ``(N - P) // 2`` and ``N - P`` of the latest ones, and each estimate equals the model's
+``forward(window, gap_at=P)`` on exactly that window (tested to 1e-5). Why keep the start: the
+transient from x0 (near x_s) is what pins down the unmeasured X2; windows of recent samples
+alone lose it, and x1 degrades past N. The paper's reference, a full recompute on the last N
+samples at every step, is :class:`FullWindowMetaFilter`.
 
 All streams share one cache tensor (one slot per stream), so :meth:`MetaFilterEngine.step_many`
 advances many streams, of different lengths, in one batched model call. The engine is not
@@ -39,12 +43,14 @@ class CapacityError(RuntimeError):
 
 @dataclass(eq=False)
 class MetaStream:
-    """One stream's state: its cache slot, the latest n_ctx raw samples and counters."""
+    """One stream's state: its cache slot, its first and latest raw samples and counters."""
 
     slot: int
     history: np.ndarray  # (n_ctx, 3) ring buffer of raw (u1, u2, y)
+    prefix: np.ndarray  # (anchor, 3) the stream's first samples, kept in every window
     n_seen: int = 0  # samples consumed so far (the next one is k = n_seen)
     pos: int = 0  # samples in the current window, i.e. cache positions in use
+    gapped: bool = False  # the window has been rebuilt: prefix, gap, latest samples
     open: bool = True
 
     def recent(self, m: int) -> np.ndarray:
@@ -79,7 +85,10 @@ class MetaFilterEngine:
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
-        self.half = self.n_ctx // 2
+        self.anchor: int = int(self.meta["config"].get("anchor", 0))
+        self.keep = (self.n_ctx - self.anchor) // 2  # latest samples kept at a rebuild
+        if not 0 <= self.anchor < self.n_ctx - 1:
+            raise ValueError(f"model anchor {self.anchor} does not fit its n_ctx {self.n_ctx}")
         self.max_streams = max_streams
         self._capacity = 0
         with torch.inference_mode():
@@ -105,7 +114,8 @@ class MetaFilterEngine:
                 raise CapacityError(f"all {self.max_streams} meta-filter streams are in use")
             self._grow(min(self.max_streams, max(1, 2 * self._capacity)))
         slot = self._free.pop()
-        return MetaStream(slot=slot, history=np.zeros((self.n_ctx, 3)))
+        return MetaStream(slot=slot, history=np.zeros((self.n_ctx, 3)),
+                          prefix=np.zeros((self.anchor, 3)))
 
     def close(self, stream: MetaStream) -> None:
         if stream.open:
@@ -115,6 +125,7 @@ class MetaFilterEngine:
     @staticmethod
     def reset(stream: MetaStream) -> None:
         stream.n_seen = stream.pos = 0
+        stream.gapped = False
 
     def step_many(self, streams: list[MetaStream], u: np.ndarray, y: np.ndarray) -> list:
         """Advance each stream by one sample in one batched call.
@@ -150,16 +161,25 @@ class MetaFilterEngine:
                 slots = torch.from_numpy(np.array([streams[i].slot for i in extend]))
                 pos = torch.from_numpy(np.array([streams[i].pos for i in extend]))
                 w = torch.from_numpy(tokens[extend]).float()
-                mean, std = self.model.step(w, self.cache, slots, pos)
+                if self.anchor:
+                    gapped = torch.from_numpy(np.array([streams[i].gapped for i in extend]))
+                    mean, std = self.model.step(w, self.cache, slots, pos, gapped)
+                else:
+                    mean, std = self.model.step(w, self.cache, slots, pos)
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             if refill:
-                # Re-anchor: the latest half window (previous samples + the new one) at 0..h-1.
-                w = np.stack([np.vstack([streams[i].recent(self.half - 1), tokens[i]])
-                              for i in refill])
+                # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
+                w = np.stack([np.vstack([streams[i].prefix, streams[i].recent(self.keep - 1),
+                                         tokens[i]]) for i in refill])
                 slots = torch.from_numpy(np.array([streams[i].slot for i in refill]))
-                mean, std = self.model.prefill(torch.from_numpy(w).float(), self.cache, slots)
+                w = torch.from_numpy(w).float()
+                if self.anchor:
+                    gap_at = torch.full((len(refill),), self.anchor, dtype=torch.long)
+                    mean, std = self.model.prefill(w, self.cache, slots, gap_at)
+                else:
+                    mean, std = self.model.prefill(w, self.cache, slots)
                 self._commit(streams, refill, tokens, mean[:, -1], std[:, -1], results,
-                             new_pos=self.half)
+                             new_pos=self.anchor + self.keep)
         return results
 
     def _commit(self, streams, rows, tokens, mean, std, results, new_pos) -> None:
@@ -172,14 +192,26 @@ class MetaFilterEngine:
                 results[i] = FloatingPointError(f"non-finite estimate at k={s.n_seen}")
                 continue
             s.history[s.n_seen % self.n_ctx] = tokens[i]
-            s.pos = new_pos if new_pos is not None else s.pos + 1
+            if s.n_seen < self.anchor:
+                s.prefix[s.n_seen] = tokens[i]
+            if new_pos is not None:
+                s.pos, s.gapped = new_pos, self.anchor > 0
+            else:
+                s.pos += 1
             results[i] = Estimate(k=s.n_seen, x_hat=mean[j], x_std=std[j])
             s.n_seen += 1
 
-    def forward(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The model on whole windows w (B, T, 3) raw, T <= n_ctx -> x_hat, x_std (B, T, 2)."""
+    def forward(self, w: np.ndarray, gap_at: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The model on whole windows w (B, T, 3) raw, T <= n_ctx -> x_hat, x_std (B, T, 2).
+
+        gap_at: the windows have a gap before this position (see the window scheme)."""
+        w = torch.from_numpy(np.asarray(w, dtype=np.float64)).float()
         with torch.inference_mode():
-            mean, std = self.model(torch.from_numpy(np.asarray(w, dtype=np.float64)).float())
+            if gap_at is None:
+                mean, std = self.model(w)
+            else:
+                mean, std = self.model(w, torch.full((len(w),), gap_at, dtype=torch.long))
         return mean.double().numpy(), std.double().numpy()
 
 
