@@ -56,6 +56,13 @@ PRESETS: dict[str, ModelConfig] = {
 }
 
 
+def gelu_erf(x: torch.Tensor) -> torch.Tensor:
+    """GELU in its exact (erf) form, written as elementwise ops. The same function as
+    ``F.gelu``; on one token it is several times cheaper than the fused CPU kernel, which
+    matters in the streaming step (per-op overhead dominates there)."""
+    return x * (0.5 + 0.5 * torch.erf(x * 0.7071067811865476))
+
+
 class CausalSelfAttention(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -65,6 +72,7 @@ class CausalSelfAttention(nn.Module):
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.dropout = cfg.dropout
+        self.scale = 1.0 / math.sqrt(self.d_head)
 
     def _heads(self, x: torch.Tensor):
         B, T, C = x.shape
@@ -105,9 +113,13 @@ class CausalSelfAttention(nn.Module):
             cache[slots, pos] = kv_new
             kv = cache[slots, :n_keys]  # (B, n_keys, 2, H, dh)
             mask = (torch.arange(n_keys, device=x.device)[None, :] <= pos[:, None])[:, None, None]
-        keys = kv[:, :, 0].transpose(1, 2)  # (B, H, n_keys, dh)
-        values = kv[:, :, 1].transpose(1, 2)
-        y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)  # (B, H, 1, dh)
+        keys = kv[:, :, 0].permute(0, 2, 3, 1)  # (B, H, dh, n_keys)
+        values = kv[:, :, 1].transpose(1, 2)  # (B, H, n_keys, dh)
+        # Attention for one query written out: cheaper than SDPA's dispatch at this size.
+        att = torch.matmul(q, keys) * self.scale  # (B, H, 1, n_keys)
+        if mask is not None:
+            att = att.masked_fill(mask.logical_not(), float("-inf"))
+        y = torch.matmul(torch.softmax(att, dim=-1), values)  # (B, H, 1, dh)
         return self.proj(y.reshape(B, C))
 
 
@@ -120,6 +132,9 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.drop(self.proj(F.gelu(self.fc(x))))
+
+    def step(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(gelu_erf(self.fc(x)))  # eval only: no dropout
 
 
 class Block(nn.Module):
@@ -138,7 +153,7 @@ class Block(nn.Module):
     def step(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
              pos: torch.Tensor, n_keys: int) -> torch.Tensor:
         x = x + self.attn.step(self.ln_1(x), cache, slots, pos, n_keys)
-        return x + self.mlp(self.ln_2(x))
+        return x + self.mlp.step(self.ln_2(x))
 
 
 class MetaFilter(nn.Module):
@@ -190,12 +205,17 @@ class MetaFilter(nn.Module):
     def normalise(self, w: torch.Tensor) -> torch.Tensor:
         return (w - self.in_mean) / self.in_std
 
-    def _outputs(self, h: torch.Tensor, z: torch.Tensor):
-        """Features h (..., d), normalised tokens z (..., 3) -> mean, log-variance (..., n_x)."""
+    def _outputs(self, h: torch.Tensor, z: torch.Tensor, streaming: bool = False):
+        """Features h (..., d), normalised tokens z (..., 3) -> mean, log-variance (..., n_x).
+
+        ``streaming``: the same heads with the GELU of the streaming step (no autograd)."""
         h = self.ln_f(h)
         mean = self.head(h) + z @ self.skip.t()
-        log_var = self.var_head(h.detach()).clamp(-12.0, 8.0)
-        return mean, log_var
+        if streaming:
+            v = self.var_head[2](gelu_erf(self.var_head[0](h)))
+        else:
+            v = self.var_head(h.detach())
+        return mean, v.clamp(-12.0, 8.0)
 
     def forward_normalised(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
         """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x).
@@ -272,7 +292,7 @@ class MetaFilter(nn.Module):
         n_keys = int(pos.max().item()) + 1
         for layer, block in enumerate(self.blocks):
             h = block.step(h, cache[layer], slots, pos, n_keys)
-        mean, log_var = self._outputs(h, z)
+        mean, log_var = self._outputs(h, z, True)
         return self._denormalise(mean, log_var)
 
 
