@@ -47,6 +47,13 @@ def test_validation_loss_falls_and_export_is_usable(tmp_path):
     np.testing.assert_array_equal(a[1], b[1])
 
 
+def test_checkpoint_exports_with_the_model_config_it_was_trained_with(tmp_path):
+    train(tiny(tmp_path, iters=4, val_every=4, ckpt_every=4, anchor=0))
+    export_checkpoint(tmp_path / "run" / "ckpt.pt", tmp_path / "again.pt")
+    assert read_meta(tmp_path / "again.pt")["config"]["anchor"] == 0  # the preset says 16
+    assert MetaFilterEngine(tmp_path / "again.pt").anchor == 0
+
+
 def test_training_windows_are_from_the_start_mid_trajectory_or_anchored(tmp_path):
     """Each window is located in its pool trajectory, independently of how it was cut."""
     cfg = tiny(tmp_path, pool_size=16)

@@ -48,6 +48,7 @@ class TrainConfig:
     n_head: int = 0
     d_model: int = 0
     n_ctx: int = 0
+    anchor: int = -1  # >= 0 overrides the preset's kept stream prefix (0: none)
     batch_size: int = 32
     iters: int = 10_000
     lr: float = 1e-3
@@ -85,6 +86,8 @@ class TrainConfig:
         for name in ("n_layer", "n_head", "d_model", "n_ctx"):
             if getattr(self, name) > 0:
                 setattr(cfg, name, getattr(self, name))
+        if self.anchor >= 0:
+            cfg.anchor = self.anchor
         return cfg
 
 
@@ -238,8 +241,8 @@ def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, gap_at: to
 def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, it: int, gen, history, elapsed):
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
-                "cfg": dataclasses.asdict(cfg), "iter": it, "gen": gen.get_state(),
-                "history": history, "elapsed": elapsed}, tmp)
+                "cfg": dataclasses.asdict(cfg), "model_cfg": cfg.model_config().to_dict(),
+                "iter": it, "gen": gen.get_state(), "history": history, "elapsed": elapsed}, tmp)
     tmp.replace(path)
 
 
@@ -336,11 +339,13 @@ def export_checkpoint(ckpt: str | os.PathLike, path: str | os.PathLike) -> dict:
     """Export the model of a checkpoint (e.g. of an interrupted run) with its summary."""
     ck = load_checkpoint(Path(os.path.expanduser(str(ckpt))))
     cfg = TrainConfig(**ck["cfg"])
-    model = MetaFilter(cfg.model_config())
+    # The model's own config when the checkpoint has it (presets may change between versions).
+    mcfg = ModelConfig(**ck["model_cfg"]) if "model_cfg" in ck else cfg.model_config()
+    model = MetaFilter(mcfg)
     model.load_state_dict(ck["model"])
     summary = training_summary(cfg, model, ck["iter"], ck["elapsed"], ck["history"],
                                ck["cfg"]["device"])
-    export(model, cfg.model_config(), path, summary)
+    export(model, mcfg, path, summary)
     return summary
 
 
