@@ -123,14 +123,16 @@ def test_report_and_figures_are_written(tiny):
         assert f"]({name})" in text
 
 
-def test_long_streams_report_rmse_after_500(tmp_path):
+def test_long_streams_report_rmse_before_and_after_500(tmp_path):
     path = make_set(tmp_path / "l.npz", 2, 520, seed=5)
     metrics = ev.evaluate(path, tmp_path / "r", ["ekf_nominal"], progress=False, figures=False)
     est = np.load(tmp_path / "r" / "estimates.npz")["ekf_nominal"]
     data = load_experiments(path)
     after = metrics["backends"]["ekf_nominal"]["rmse_after500"]
+    before = metrics["backends"]["ekf_nominal"]["rmse_50to500"]
     for j in range(2):
         assert after["x"][j] == pytest.approx(rmse_loop(data["x"], est, j, 500), rel=1e-12)
+        assert before["x"][j] == pytest.approx(rmse_loop(data["x"], est, j, 50, 500), rel=1e-12)
         assert after["x_noiseless"][j] == pytest.approx(
             rmse_loop(data["x_noiseless"], est, j, 500), rel=1e-12)
 

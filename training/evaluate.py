@@ -199,7 +199,10 @@ def backend_metrics(data: dict, run: Run) -> dict:
         f"rmse_after{SPLIT_K[0]}": {t: _rmse(e[:, SPLIT_K[0]:]) for t, e in err.items()},
     }
     if SPLIT_K[1] < T:
-        m[f"rmse_after{SPLIT_K[1]}"] = {t: _rmse(e[:, SPLIT_K[1]:]) for t, e in err.items()}
+        # Streams longer than n_ctx: the samples before it (past the transient) against after.
+        a, b = SPLIT_K
+        m[f"rmse_{a}to{b}"] = {t: _rmse(e[:, a:b]) for t, e in err.items()}
+        m[f"rmse_after{b}"] = {t: _rmse(e[:, b:]) for t, e in err.items()}
     if run.x_std is not None:
         inside = np.abs(err["x"]) <= COVERAGE_Z * run.x_std[ok]
         m["coverage95"] = {"x": _per_state(inside.mean(axis=(0, 1)))}
