@@ -32,5 +32,5 @@ report: $(VENV)/.installed
 	$(PY) -m training.dataset --n 100 --T 2000 --seed 2 --out $(RUNS)/test_T2000_seed2.npz
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000_full \
-		--backends meta_filter,meta_filter_full_window --instances 0:10
+		--backends meta_filter,meta_filter_full_window --instances 0:20
 	$(PY) -m service.bench --steps 2000 --json $(RUNS)/bench.json
