@@ -119,27 +119,29 @@ class WindowStream:
         is_anchored = (kind >= self.cfg.p_start) & (kind < self.cfg.p_start + self.cfg.p_anchor)
         off = torch.randint(1, self.traj_len - self.n_ctx + 1, (B,), generator=self.gen)
         off[is_start] = 0
-        cols, gap_at = window_columns(off, self.n_ctx, self.anchor, is_anchored, self.traj_len,
-                                      self.gen)
+        later = None
+        if self.anchor > 0 and bool(is_anchored.any()):
+            rest = self.n_ctx - self.anchor  # the later run starts after a real gap
+            later = torch.randint(self.anchor + 1, self.traj_len - rest + 1, (B,),
+                                  generator=self.gen)
+        cols, gap_at = window_columns(off, self.n_ctx, self.anchor, is_anchored, later)
         rows = idx[:, None]
         return self.pool["w"][rows, cols], self.pool["x"][rows, cols], gap_at
 
 
 def window_columns(off: torch.Tensor, n_ctx: int, anchor: int, anchored: torch.Tensor,
-                   traj_len: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sample indices (B, n_ctx) of each window and its gap position (B,).
+                   later: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample indices (B, n_ctx) of each window and its gap position (B,) (n_ctx: none).
 
     A plain window is ``off .. off + n_ctx - 1``; an anchored one (where ``anchored``, if
-    ``anchor`` > 0) is samples ``0 .. anchor - 1``, then ``s .. s + n_ctx - anchor - 1`` for a
-    random s > anchor, with its gap at position ``anchor``."""
+    ``later`` is given) is samples ``0 .. anchor - 1``, then ``later .. later + n_ctx - anchor
+    - 1``, with its gap at position ``anchor``."""
     B = len(off)
     cols = off[:, None] + torch.arange(n_ctx)
     gap_at = torch.full((B,), n_ctx, dtype=torch.long)
-    if anchor > 0 and bool(anchored.any()):
-        rest = n_ctx - anchor
-        s = torch.randint(anchor + 1, traj_len - rest + 1, (B,), generator=gen)
+    if later is not None:
         joined = torch.cat([torch.arange(anchor).expand(B, anchor),
-                            s[:, None] + torch.arange(rest)], dim=1)
+                            later[:, None] + torch.arange(n_ctx - anchor)], dim=1)
         cols = torch.where(anchored[:, None], joined, cols)
         gap_at = torch.where(anchored, torch.full_like(gap_at, anchor), gap_at)
     return cols, gap_at
@@ -156,13 +158,8 @@ def validation_set(cfg: TrainConfig, n_ctx: int, anchor: int):
     first, second = n // kinds, 2 * n // kinds
     off = torch.full((n,), n_ctx, dtype=torch.long)
     off[:first] = 0
-    anchored = torch.arange(n) >= second
-    cols = off[:, None] + torch.arange(n_ctx)
-    gap_at = torch.full((n,), n_ctx, dtype=torch.long)
-    if anchor > 0:
-        joined = torch.cat([torch.arange(anchor), n_ctx + torch.arange(n_ctx - anchor)])
-        cols[anchored] = joined
-        gap_at[anchored] = anchor
+    later = torch.full((n,), n_ctx) if anchor > 0 else None  # anchored: prefix, then n_ctx..
+    cols, gap_at = window_columns(off, n_ctx, anchor, torch.arange(n) >= second, later)
     rows = torch.arange(n)[:, None]
     return w[rows, cols], x[rows, cols], gap_at
 
