@@ -58,8 +58,8 @@ PRESETS: dict[str, ModelConfig] = {
 
 def gelu_erf(x: torch.Tensor) -> torch.Tensor:
     """GELU in its exact (erf) form, written as elementwise ops. The same function as
-    ``F.gelu``; on one token it is several times cheaper than the fused CPU kernel, which
-    matters in the streaming step (per-op overhead dominates there)."""
+    ``F.gelu``; in the TorchScript streaming step (one token) it measured faster than the
+    fused CPU kernel on this project's machine, where per-op overhead dominates."""
     return x * (0.5 + 0.5 * torch.erf(x * 0.7071067811865476))
 
 
