@@ -1,18 +1,18 @@
 """Training: a tiny config learns, checkpoints resume exactly, the export carries its config."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 import torch
 
 from service.filters.meta import MetaFilterEngine
-from training.export import read_meta
+from training.export import export_checkpoint, read_meta
 from training.model import MetaFilter, ModelConfig
 from training.train import (
     TrainConfig,
     WindowStream,
-    export_checkpoint,
     learning_rate,
     parse_args,
     train,
@@ -32,8 +32,8 @@ def test_validation_loss_falls_and_export_is_usable(tmp_path):
     hist = summary["history"]
     assert hist[-1]["loss"] < hist[0]["loss"] - 0.02
     meta = read_meta(tmp_path / "m.pt")
-    assert meta["config"] == dataclasses.asdict(ModelConfig(n_layer=2, n_head=2, d_model=16,
-                                                            n_ctx=64, anchor=16))
+    expected = ModelConfig(n_layer=2, n_head=2, d_model=16, n_ctx=64, anchor=16)
+    assert meta["config"] == json.loads(json.dumps(dataclasses.asdict(expected)))
     assert meta["training"]["iters"] == 60
     engine = MetaFilterEngine(tmp_path / "m.pt")
     assert engine.n_ctx == 64
@@ -61,7 +61,7 @@ def test_training_windows_are_from_the_start_mid_trajectory_or_anchored(tmp_path
     stream = WindowStream(cfg, n_ctx, anchor, torch.Generator().manual_seed(5))
     kinds = {"start": 0, "mid": 0, "anchored": 0}
     for _ in range(20):
-        w, x, gap_at = stream.next(16)
+        w, x, gap_at, _ = stream.next(16)
         pool_w, pool_x = stream.pool["w"], stream.pool["x"]
         for b in range(len(w)):
             # where the window's last sample lies in the pool (samples are continuous draws)
@@ -103,6 +103,7 @@ def test_y_skip_starts_from_the_measurement():
         m.in_std.copy_(torch.tensor([20.0, 20.0, 15.0]))
         m.x_mean.copy_(torch.tensor([27.0, 47.0]))
         m.x_std.copy_(torch.tensor([16.0, 15.0]))
+        m.set_links()
         w = torch.tensor([[[190.0, 200.0, 51.0], [210.0, 230.0, 44.0]]])
         x_hat, x_std = m(w)
     np.testing.assert_allclose(x_hat[0, :, 1].numpy(), [51.0, 44.0], atol=1e-4)

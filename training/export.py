@@ -18,7 +18,8 @@ from pathlib import Path
 import torch
 
 from service import plant
-from training.model import PRESETS, MetaFilter, ModelConfig
+from training.model import PRESETS, MetaFilter, ModelConfig, count_parameters
+from training.simulate import DEFAULT_PRIOR, MIXTURE_SLOW_AMPLITUDE, MIXTURE_SLOW_HOLD, ClassPrior
 
 
 def window_scheme(cfg: ModelConfig) -> str:
@@ -37,7 +38,26 @@ def window_scheme(cfg: ModelConfig) -> str:
             "latest")
 
 
+def input_prior_record(prior: ClassPrior) -> dict:
+    """The training input prior, for ``meta.json``: its kind, options and mixture weights."""
+    rec = dataclasses.asdict(prior)
+    if prior.inputs == "mixture":
+        rec["mixture_slow_prbs"] = {"amplitude": list(MIXTURE_SLOW_AMPLITUDE),
+                                    "hold": list(MIXTURE_SLOW_HOLD)}
+    return rec
+
+
+def input_support(prior: dict | None) -> dict:
+    """The input range a prior covers, per channel: u_s +/- its widest level (every kind's
+    levels lie in u_s +/- band, the PRBS's at u_s +/- amplitude)."""
+    prior = prior or dataclasses.asdict(DEFAULT_PRIOR)
+    half = prior["prbs_amplitude"] if prior["inputs"] == "prbs" else max(
+        prior["band"], prior["prbs_amplitude"])
+    return {"u_low": [u - half for u in plant.U_S], "u_high": [u + half for u in plant.U_S]}
+
+
 def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None) -> dict:
+    prior = (summary or {}).get("input_prior")
     return {
         "format": "evap-metafilter/1",
         "config": cfg.to_dict(),
@@ -50,6 +70,10 @@ def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None)
         },
         "io": "forward(w: (B,T,3) raw u1,u2,y) -> (x_hat (B,T,2), x_std (B,T,2)) raw units",
         "window_scheme": window_scheme(cfg),
+        # What the model was trained on: inputs outside this range are flagged by the service.
+        "input_support": input_support(prior),
+        "input_prior": prior,
+        "physical_range": cfg.x_bounds,
         "training": summary or {},
     }
 
@@ -102,6 +126,40 @@ def set_normalisation(model: MetaFilter, norm: dict) -> None:
     with torch.no_grad():
         for key in ("in_mean", "in_std", "x_mean", "x_std"):
             getattr(model, key).copy_(torch.tensor(norm[key], dtype=torch.float32))
+    model.set_links()  # the physical links have slope 1 at the class mean
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    # weights_only: a checkpoint is plain tensors and containers, never arbitrary objects.
+    return torch.load(Path(os.path.expanduser(str(path))), map_location="cpu", weights_only=True)
+
+
+def training_summary(cfg: dict, model: MetaFilter, iters: int, wall_time_s: float,
+                     history: list, device) -> dict:
+    """What the exported model says about its training (``meta.json["training"]``); cfg is
+    the run's ``TrainConfig`` as a dict."""
+    return {
+        "preset": cfg["preset"], "iters": iters, "batch_size": cfg["batch_size"],
+        "wall_time_s": round(wall_time_s, 1), "device": str(device),
+        "threads": cfg["threads"], "n_params": count_parameters(model), "target": cfg["target"],
+        "seed": cfg["seed"], "val_seed": cfg["val_seed"],
+        "final_val": history[-1] if history else None, "history": history,
+        "train_config": cfg, "torch": torch.__version__,
+        "weights": "ema" if cfg.get("ema", 0) > 0 else "last",
+        "input_prior": input_prior_record(ClassPrior(inputs=cfg.get("inputs", "prbs"))),
+    }
+
+
+def export_checkpoint(ckpt: str | os.PathLike, path: str | os.PathLike) -> dict:
+    """Export the model of a checkpoint (e.g. of an interrupted run) with its summary: the
+    weight average when the run kept one, else the last weights."""
+    ck = load_checkpoint(ckpt)
+    model = MetaFilter(ModelConfig(**ck["model_cfg"]))  # the config it was trained with
+    model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
+    summary = training_summary(ck["cfg"], model, ck["iter"], ck["elapsed"], ck["history"],
+                               ck["cfg"]["device"])
+    export(model, ModelConfig(**ck["model_cfg"]), path, summary)
+    return summary
 
 
 def read_meta(path: str | os.PathLike) -> dict:
@@ -113,8 +171,6 @@ def read_meta(path: str | os.PathLike) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     import argparse
-
-    from training.train import export_checkpoint
 
     ap = argparse.ArgumentParser(
         prog="python -m training.export",

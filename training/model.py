@@ -11,6 +11,13 @@ every position. Two heads sit on the final features:
 * the variance head gives a per-state log-variance. It reads *detached* features and is
   trained by a Gaussian NLL on the detached error, so it cannot spoil the mean.
 
+Estimates are physical by construction: the state head's linear output ``t`` (raw units)
+goes through a link into the state's range, ``lo + (hi - lo) * sigmoid(.)`` for a bounded
+state and ``lo + softplus(.)`` for a state bounded below, each with slope 1 at the class
+mean (softplus is exactly the identity above 20 kPa), so the estimate stays inside
+``0 < X2 <= 100``, ``P2 > 0`` for any input. Normalised inputs are clamped to +/-100 class
+standard deviations, so no finite input can make the network overflow.
+
 Besides ``forward`` (a whole window), the exported module has an incremental path with an
 explicit KV cache shared by many streams: ``prefill`` encodes a window into cache slots
 and ``step`` appends one sample per stream (streams of different lengths in one call).
@@ -44,6 +51,12 @@ class ModelConfig:
     # gap embedding. The start of a stream is what pins the hidden state down (the transient
     # from x0 near x_s); a window of recent samples alone forgets it. 0 = no kept prefix.
     anchor: int = 0
+    # Physical range of each state, (low, high), high None = unbounded: estimates are mapped
+    # into it by construction (see ``MetaFilter._physical``). None: a plain linear head.
+    x_bounds: tuple | None = ((0.0, 100.0), (0.0, None))  # 0 < X2 <= 100, P2 > 0 (SPEC 1.6)
+    # Auxiliary head: predicts the instance's normalised parameters (training only; unused
+    # by the exported methods). 0 = none.
+    n_aux: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -179,6 +192,8 @@ class MetaFilter(nn.Module):
         self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, cfg.n_x)
+        if cfg.n_aux > 0:
+            self.param_head = nn.Linear(cfg.d_model, cfg.n_aux)
         self.var_head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
                                       nn.Linear(cfg.d_model, cfg.n_x))
         self.register_buffer("in_mean", torch.zeros(n_in))
@@ -189,6 +204,14 @@ class MetaFilter(nn.Module):
         if cfg.y_skip:
             skip[cfg.measured_state, cfg.n_u] = 1.0
         self.register_buffer("skip", skip)
+        # The links into the physical range (their slopes are set with the normalisation).
+        self.physical = cfg.x_bounds is not None
+        bounds = cfg.x_bounds or [(0.0, None)] * cfg.n_x
+        self.register_buffer("x_lo", torch.tensor([float(b[0]) for b in bounds]))
+        self.register_buffer("x_span", torch.tensor([0.0 if b[1] is None else b[1] - b[0]
+                                                     for b in bounds]))
+        self.register_buffer("link_c0", torch.zeros(cfg.n_x))
+        self.register_buffer("link_c1", torch.ones(cfg.n_x))
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -201,29 +224,59 @@ class MetaFilter(nn.Module):
         nn.init.zeros_(self.head.weight)  # start from the mean state (and y for P2)
         nn.init.normal_(self.wge, 0.0, 0.02)  # the scale of the position embedding
 
+    def set_links(self) -> None:
+        """Slopes of the bounded links: the estimate equals the linear head's output, with
+        slope 1, at the class mean ``x_mean`` (call after setting the normalisation)."""
+        with torch.no_grad():
+            span = self.x_span.clamp(min=1e-6)
+            p = ((self.x_mean - self.x_lo) / span).clamp(1e-3, 1 - 1e-3)
+            self.link_c0.copy_(torch.log(p / (1 - p)))
+            self.link_c1.copy_(1.0 / (span * p * (1 - p)))
+
     # -- normalised core (used by the trainer) ---------------------------------------------
     def normalise(self, w: torch.Tensor) -> torch.Tensor:
-        return (w - self.in_mean) / self.in_std
+        # beyond 100 class stds an input says nothing more; clamped, no finite input overflows
+        return ((w - self.in_mean) / self.in_std).clamp(-100.0, 100.0)
+
+    def _physical(self, t: torch.Tensor) -> torch.Tensor:
+        """Linear raw estimates t (..., n_x) -> estimates inside each state's range."""
+        if not self.physical:
+            return t
+        # pre-activations bounded at +/-30: sigmoid(-30) and softplus(-30) are > 0 in fp32
+        a = (self.link_c0 + self.link_c1 * (t - self.x_mean)).clamp(-30.0, 30.0)
+        bounded = self.x_lo + self.x_span * torch.sigmoid(a)
+        below = self.x_lo + F.softplus((t - self.x_lo).clamp(min=-30.0))
+        return torch.where(self.x_span > 0, bounded, below)
 
     def _outputs(self, h: torch.Tensor, z: torch.Tensor, streaming: bool = False):
-        """Features h (..., d), normalised tokens z (..., 3) -> mean, log-variance (..., n_x).
+        """Features h (..., d), normalised tokens z (..., 3) -> raw estimate (in the states'
+        physical range) and normalised log-variance (..., n_x).
 
         ``streaming``: the same heads with the GELU of the streaming step (no autograd)."""
         h = self.ln_f(h)
-        mean = self.head(h) + z @ self.skip.t()
+        t = (self.head(h) + z @ self.skip.t()) * self.x_std + self.x_mean
         if streaming:
             v = self.var_head[2](gelu_erf(self.var_head[0](h)))
         else:
             v = self.var_head(h.detach())
-        return mean, v.clamp(-12.0, 8.0)
+        return self._physical(t), v.clamp(-12.0, 8.0)
 
     def forward_normalised(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
         """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x).
 
         gap_at (B,) long, optional: window b has a gap before position gap_at[b] (samples
         from there on are not contiguous with the ones before); T or more means no gap."""
+        mean, log_var, _ = self.forward_train(z, gap_at)
+        return mean, log_var
+
+    @torch.jit.unused
+    def forward_train(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
+        """As ``forward_normalised``, plus the auxiliary parameter head's output (B, T, n_aux)
+        (None without one). Training only."""
         h, _ = self._encode(z, False, gap_at)
-        return self._outputs(h, z)
+        x_hat, log_var = self._outputs(h, z)
+        aux = self.param_head(self.ln_f(h)) if hasattr(self, "param_head") else None
+        return (x_hat - self.x_mean) / self.x_std, log_var, aux
 
     def _encode(self, z: torch.Tensor, keep_kv: bool, gap_at: torch.Tensor | None):
         """Final-layer features (B, T, d) and, if asked, each layer's (B, T, 2, H, dh) keys and
@@ -241,8 +294,8 @@ class MetaFilter(nn.Module):
                 kv.append(torch.stack([k.transpose(1, 2), v.transpose(1, 2)], dim=2))
         return h, kv
 
-    def _denormalise(self, mean: torch.Tensor, log_var: torch.Tensor):
-        return mean * self.x_std + self.x_mean, torch.exp(0.5 * log_var) * self.x_std
+    def _std(self, log_var: torch.Tensor) -> torch.Tensor:
+        return torch.exp(0.5 * log_var) * self.x_std
 
     # -- raw interface (exported) ----------------------------------------------------------
     def forward(self, w: torch.Tensor, gap_at: torch.Tensor | None = None):
@@ -252,7 +305,9 @@ class MetaFilter(nn.Module):
         (B,) long, optional: see ``forward_normalised``.
         """
         z = self.normalise(w)
-        return self._denormalise(*self.forward_normalised(z, gap_at))
+        h, _ = self._encode(z, False, gap_at)
+        x_hat, log_var = self._outputs(h, z)
+        return x_hat, self._std(log_var)
 
     @torch.jit.export
     def new_cache(self, n_slots: int) -> torch.Tensor:
@@ -273,7 +328,8 @@ class MetaFilter(nn.Module):
         h, kv = self._encode(z, True, gap_at)
         for layer in range(self.n_layer):
             cache[layer, slots, :T] = kv[layer]
-        return self._denormalise(*self._outputs(h, z))
+        x_hat, log_var = self._outputs(h, z)
+        return x_hat, self._std(log_var)
 
     @torch.jit.export
     def step(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor,
@@ -292,8 +348,8 @@ class MetaFilter(nn.Module):
         n_keys = int(pos.max().item()) + 1
         for layer, block in enumerate(self.blocks):
             h = block.step(h, cache[layer], slots, pos, n_keys)
-        mean, log_var = self._outputs(h, z, True)
-        return self._denormalise(mean, log_var)
+        x_hat, log_var = self._outputs(h, z, True)
+        return x_hat, self._std(log_var)
 
 
 def count_parameters(model: nn.Module) -> int:

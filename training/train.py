@@ -3,7 +3,16 @@
     python -m training.train --preset cpu --iters 12000 --out ~/.cache/evap/cpu \\
         --export models/meta_filter.pt
 
-Batches are simulated on the fly (no fixed training set): a pool of trajectories twice as
+A run that outlives one sitting writes its checkpoint into the repository and goes on from it
+(one file per run, replaced by each continuation, with the run's history beside it):
+
+    python -m training.train --preset cpu --n-head 2 --iters 40000 --out checkpoints/mix1 \\
+        --stop-minutes 90          # first sitting: stops, checkpoints, exports
+    python -m training.train --out checkpoints/mix1 --resume --stop-minutes 90   # later ones
+
+Batches are simulated on the fly (no fixed training set), with inputs drawn from the
+documented mixture of every kind a plant in operation sees (``training.simulate.MIXTURE``,
+recorded in the model's meta.json): a pool of trajectories twice as
 long as the context is simulated, windows of ``n_ctx`` samples are cut from it and the pool
 is renewed every few batches. Windows are of three kinds, the ones deployment meets:
 
@@ -17,12 +26,16 @@ The decoder is causal, so a window of ``n_ctx`` samples trains every length 1..n
 
 Loss (normalised units): MSE of the state head on the target state, plus a Gaussian NLL of
 the variance head on the detached error (the variance head reads detached features, so the
-NLL never reaches the mean). AdamW, linear warmup + cosine decay, gradient clipping.
+NLL never reaches the mean), plus (``--aux-weight``) the MSE of an auxiliary head that
+predicts the instance's 19 normalised parameters: a direct signal for identifying the plant.
+AdamW, linear warmup + cosine decay, gradient clipping; validation and export use an
+exponential moving average of the weights (``--ema``).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -34,9 +47,10 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from training.export import export, set_normalisation
-from training.model import PRESETS, MetaFilter, ModelConfig, count_parameters
-from training.simulate import sample_instances
+from service import plant
+from training.export import export, load_checkpoint, set_normalisation, training_summary
+from training.model import PRESETS, MetaFilter, ModelConfig
+from training.simulate import INPUT_KINDS, ClassPrior, sample_instances
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -57,6 +71,9 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     target: str = "x"  # x (true state, SPEC 1.7) or x_noiseless (the paper's target)
+    inputs: str = "mixture"  # input kind of the training prior (training.simulate.INPUT_KINDS)
+    aux_weight: float = 0.0  # > 0: auxiliary head on the 19 normalised parameters, this weight
+    ema: float = 0.999  # decay of the weight average used for validation and export (0 = off)
     # The measured state's error is scored in units of the measurement-noise std (sqrt(R)),
     # the hidden state's in its class std: in class units the P2 error (~1 kPa against a
     # 15 kPa spread) is 100x smaller than X2's and the trunk would never learn to denoise.
@@ -77,6 +94,7 @@ class TrainConfig:
     export: str = ""  # write the TorchScript model here at the end ("" = out/meta_filter.pt)
     max_minutes: float = 0.0  # > 0: stop after this wall time (then checkpoint and export)
     stop_at: int = 0  # > 0: stop at this iteration (split a run over sessions; --resume goes on)
+    stop_minutes: float = 0.0  # > 0: stop after this wall time, schedule untouched (--resume)
     ckpt_every: int = 500
     progress: bool = True
     extra: dict = field(default_factory=dict)  # free-form notes saved with the model
@@ -88,7 +106,19 @@ class TrainConfig:
                 setattr(cfg, name, getattr(self, name))
         if self.anchor >= 0:
             cfg.anchor = self.anchor
+        cfg.n_aux = plant.N_PARAMS if self.aux_weight > 0 else 0
         return cfg
+
+    def prior(self) -> ClassPrior:
+        if self.inputs not in INPUT_KINDS:
+            raise ValueError(f"unknown input kind {self.inputs!r}: one of {INPUT_KINDS}")
+        return ClassPrior(inputs=self.inputs)
+
+
+def normalised_params(params: torch.Tensor, prior: ClassPrior) -> torch.Tensor:
+    """(..., 19) parameters -> their multipliers' draws rescaled to unit variance."""
+    nominal = torch.tensor(plant.NOMINAL, dtype=params.dtype)
+    return (params / nominal - 1.0) / prior.param_spread * math.sqrt(3.0)
 
 
 # -- data ----------------------------------------------------------------------------------
@@ -102,14 +132,17 @@ class WindowStream:
         self.drawn = 0
 
     def _renew(self) -> None:
-        d = sample_instances(self.cfg.pool_size, self.traj_len, self.gen)
+        prior = self.cfg.prior()
+        d = sample_instances(self.cfg.pool_size, self.traj_len, self.gen, prior)
         self.pool = {"w": torch.cat([d["u"], d["y"]], dim=-1).float(),
-                     "x": d[self.cfg.target].float()}
+                     "x": d[self.cfg.target].float(),
+                     "p": normalised_params(d["params"], prior).float()}
         self.drawn = 0
 
-    def next(self, B: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """A batch of raw windows (B, n_ctx, 3), their target states (B, n_ctx, 2) and the
-        position of each window's gap (B,) (n_ctx: none)."""
+    def next(self, B: int) -> tuple[torch.Tensor, ...]:
+        """A batch of raw windows (B, n_ctx, 3), their target states (B, n_ctx, 2), the
+        position of each window's gap (B,) (n_ctx: none) and the instances' normalised
+        parameters (B, 19)."""
         if self.pool is None or self.drawn >= self.cfg.pool_reuse * self.cfg.pool_size:
             self._renew()
         self.drawn += B
@@ -126,7 +159,7 @@ class WindowStream:
                                   generator=self.gen)
         cols, gap_at = window_columns(off, self.n_ctx, self.anchor, is_anchored, later)
         rows = idx[:, None]
-        return self.pool["w"][rows, cols], self.pool["x"][rows, cols], gap_at
+        return self.pool["w"][rows, cols], self.pool["x"][rows, cols], gap_at, self.pool["p"][idx]
 
 
 def window_columns(off: torch.Tensor, n_ctx: int, anchor: int, anchored: torch.Tensor,
@@ -150,7 +183,9 @@ def window_columns(off: torch.Tensor, n_ctx: int, anchor: int, anchored: torch.T
 def validation_set(cfg: TrainConfig, n_ctx: int, anchor: int):
     """Fixed windows (raw w, target x, gap_at): from sample 0, from mid-trajectory (offset
     n_ctx), and, for models with an anchor, anchored (prefix, then samples from n_ctx on)."""
-    d = sample_instances(cfg.val_size, 2 * n_ctx, torch.Generator().manual_seed(cfg.val_seed))
+    prior = cfg.prior()
+    d = sample_instances(cfg.val_size, 2 * n_ctx, torch.Generator().manual_seed(cfg.val_seed),
+                         prior)
     w = torch.cat([d["u"], d["y"]], dim=-1).float()
     x = d[cfg.target].float()
     n = cfg.val_size
@@ -161,12 +196,13 @@ def validation_set(cfg: TrainConfig, n_ctx: int, anchor: int):
     later = torch.full((n,), n_ctx) if anchor > 0 else None  # anchored: prefix, then n_ctx..
     cols, gap_at = window_columns(off, n_ctx, anchor, torch.arange(n) >= second, later)
     rows = torch.arange(n)[:, None]
-    return w[rows, cols], x[rows, cols], gap_at
+    return w[rows, cols], x[rows, cols], gap_at, normalised_params(d["params"], prior).float()
 
 
-def measure_normalisation(seed: int = 99, n: int = 512, T: int = 1000) -> dict:
+def measure_normalisation(seed: int = 99, n: int = 512, T: int = 1000,
+                          prior: ClassPrior | None = None) -> dict:
     """Normalisation constants of the class, from a fixed pilot set."""
-    d = sample_instances(n, T, torch.Generator().manual_seed(seed))
+    d = sample_instances(n, T, torch.Generator().manual_seed(seed), prior or ClassPrior())
     u_mean, u_std = d["u"].mean((0, 1)), d["u"].std((0, 1))
     x_mean, x_std = d["x"].mean((0, 1)), d["x"].std((0, 1))
     # y measures P2: give it P2's constants, so the skip connection y -> P2 is exact.
@@ -186,19 +222,24 @@ def state_weights(model: MetaFilter, cfg: TrainConfig) -> torch.Tensor:
 
 
 def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.Tensor,
-           gap_at: torch.Tensor | None = None):
-    """(total, mse, nll, normalised mean) for raw windows w, target states x and the windows'
-    gap positions.
+           gap_at: torch.Tensor | None = None, params: torch.Tensor | None = None,
+           aux_weight: float = 0.0):
+    """(total, mse, nll, aux, normalised mean) for raw windows w, target states x, the
+    windows' gap positions and the instances' normalised parameters (B, 19).
 
     mse is weighted per state by ``weights`` (n_x,); the NLL is not (it only fits the
-    variance head, whose own scale absorbs any weight)."""
+    variance head, whose own scale absorbs any weight); aux is the parameter head's MSE
+    (0 without one), weighted by ``aux_weight`` in the total."""
     z = model.normalise(w)
     x_n = (x - model.x_mean) / model.x_std
-    mean, log_var = model.forward_normalised(z, gap_at)
+    mean, log_var, p_hat = model.forward_train(z, gap_at)
     mse = ((mean - x_n).pow(2) * weights).mean()
     err2 = (mean.detach() - x_n).pow(2)
     nll = 0.5 * (log_var + err2 * torch.exp(-log_var)).mean()
-    return mse + nll, mse, nll, mean
+    aux = torch.zeros(())
+    if p_hat is not None and params is not None:
+        aux = (p_hat - params[:, None, :]).pow(2).mean()
+    return mse + nll + aux_weight * aux, mse, nll, aux, mean
 
 
 def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
@@ -216,36 +257,54 @@ def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
 
 
 @torch.no_grad()
-def evaluate_val(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, gap_at: torch.Tensor,
-                 device, weights: torch.Tensor) -> dict:
+def evaluate_val(model: MetaFilter, val: tuple, device, weights: torch.Tensor,
+                 aux_weight: float = 0.0) -> dict:
+    """Losses and raw RMSE per state on the fixed validation windows ``val`` (w, x, gap_at,
+    params); with an auxiliary head also its MSE, and the RMSE over the first and the last
+    half of the window positions (the late half is where identification must pay)."""
+    was_training = model.training
     model.eval()
-    tot, mse, nll, sq = 0.0, 0.0, 0.0, torch.zeros(x.shape[-1])
+    tot, mse, nll, aux = 0.0, 0.0, 0.0, 0.0
+    sq = torch.zeros(2, val[1].shape[-1])
     n = 0
-    for i in range(0, len(w), 32):
-        wb, xb, gb = w[i:i + 32].to(device), x[i:i + 32].to(device), gap_at[i:i + 32].to(device)
-        t, m, l_, mean = losses(model, wb, xb, weights, gb)
+    for i in range(0, len(val[0]), 32):
+        wb, xb, gb, pb = (a[i:i + 32].to(device) for a in val)
+        t, m, l_, a, mean = losses(model, wb, xb, weights, gb, pb, aux_weight)
         x_hat = mean * model.x_std + model.x_mean  # raw units, from the same forward pass
-        b = len(wb)
-        tot, mse, nll = tot + t.item() * b, mse + m.item() * b, nll + l_.item() * b
-        sq += (x_hat - xb).pow(2).mean(dim=(0, 1)).cpu() * b
+        b, half = len(wb), wb.shape[1] // 2
+        tot, mse, nll, aux = tot + t.item() * b, mse + m.item() * b, nll + l_.item() * b, \
+            aux + a.item() * b
+        e2 = (x_hat - xb).pow(2)
+        sq += torch.stack([e2[:, :half].mean(dim=(0, 1)), e2[:, half:].mean(dim=(0, 1))]).cpu() * b
         n += b
-    model.train()
-    return {"loss": tot / n, "mse": mse / n, "nll": nll / n,
-            "rmse": (sq / n).sqrt().tolist()}
+    model.train(was_training)
+    out = {"loss": tot / n, "mse": mse / n, "nll": nll / n,
+           "rmse": (sq.mean(0) / n).sqrt().tolist(),
+           "rmse_early": (sq[0] / n).sqrt().tolist(), "rmse_late": (sq[1] / n).sqrt().tolist()}
+    if aux_weight > 0:
+        out["aux"] = aux / n
+    return out
+
+
+@torch.no_grad()
+def update_ema(ema: MetaFilter, model: MetaFilter, decay: float) -> None:
+    for pe, p in zip(ema.parameters(), model.parameters(), strict=True):
+        pe.lerp_(p, 1.0 - decay)
 
 
 # -- checkpoints (one place each) -------------------------------------------------------------
-def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, it: int, gen, history, elapsed):
+def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, it: int, gen, history, elapsed,
+                    ema: MetaFilter | None = None):
+    """The run's one checkpoint (replaced each time) and, beside it, its history as JSON."""
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
+                "ema": None if ema is None else ema.state_dict(),
                 "cfg": dataclasses.asdict(cfg), "model_cfg": cfg.model_config().to_dict(),
                 "iter": it, "gen": gen.get_state(), "history": history, "elapsed": elapsed}, tmp)
     tmp.replace(path)
-
-
-def load_checkpoint(path: Path) -> dict:
-    # weights_only: a checkpoint is plain tensors and containers, never arbitrary objects.
-    return torch.load(path, map_location="cpu", weights_only=True)
+    (path.parent / "history.json").write_text(json.dumps(
+        {"iter": it, "elapsed_s": round(elapsed, 1), "train_config": dataclasses.asdict(cfg),
+         "history": history}, indent=1))
 
 
 # -- the loop ---------------------------------------------------------------------------------
@@ -260,8 +319,9 @@ def train(cfg: TrainConfig) -> dict:
     mcfg = cfg.model_config()
     torch.manual_seed(cfg.seed)
     model = MetaFilter(mcfg)
-    set_normalisation(model, measure_normalisation())
+    set_normalisation(model, measure_normalisation(prior=cfg.prior()))
     model.to(device)
+    ema = copy.deepcopy(model) if cfg.ema > 0 else None
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
@@ -272,15 +332,18 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
         model.load_state_dict(ck["model"])
+        if ema is not None:
+            ema.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
         opt.load_state_dict(ck["opt"])
         gen.set_state(ck["gen"])
         start_it, history, elapsed0 = ck["iter"], ck["history"], ck["elapsed"]
     stream = WindowStream(cfg, mcfg.n_ctx, mcfg.anchor, gen)
-    w_val, x_val, gap_val = validation_set(cfg, mcfg.n_ctx, mcfg.anchor)
+    val = validation_set(cfg, mcfg.n_ctx, mcfg.anchor)
     weights = state_weights(model, cfg).to(device)
     autocast = device.type == "cuda"
     t0 = time.time()
     deadline = t0 + cfg.max_minutes * 60 if cfg.max_minutes > 0 else math.inf
+    stop_time = t0 + cfg.stop_minutes * 60 if cfg.stop_minutes > 0 else math.inf
     bar = tqdm(range(start_it, cfg.iters), initial=start_it, total=cfg.iters,
                disable=not cfg.progress, dynamic_ncols=True)
     it = start_it
@@ -290,59 +353,37 @@ def train(cfg: TrainConfig) -> dict:
         lr = learning_rate(cfg, it, time_frac)
         for group in opt.param_groups:
             group["lr"] = lr
-        w, x, gap_at = stream.next(cfg.batch_size)
-        w, x, gap_at = w.to(device), x.to(device), gap_at.to(device)
+        w, x, gap_at, params = (a.to(device) for a in stream.next(cfg.batch_size))
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            loss, mse, _, _ = losses(model, w, x, weights, gap_at)
+            loss, mse, _, _, _ = losses(model, w, x, weights, gap_at, params, cfg.aux_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
+        if ema is not None:  # the average warms up with the run (short runs stay usable)
+            update_ema(ema, model, min(cfg.ema, (it + 1) / (it + 10)))
         bar.set_postfix(loss=f"{loss.item():.4f}", mse=f"{mse.item():.4f}", lr=f"{lr:.1e}")
-        last = it + 1 == cfg.iters or it + 1 == cfg.stop_at or time.time() > deadline
+        now = time.time()
+        last = (it + 1 == cfg.iters or it + 1 == cfg.stop_at or now > deadline
+                or now > stop_time)
         if (it + 1) % cfg.val_every == 0 or last:
-            val = evaluate_val(model, w_val, x_val, gap_val, device, weights)
-            history.append({"iter": it + 1, "time_s": elapsed0 + time.time() - t0, **val})
+            scores = evaluate_val(ema or model, val, device, weights, cfg.aux_weight)
+            history.append({"iter": it + 1, "time_s": elapsed0 + now - t0, **scores})
             tqdm.write(json.dumps(history[-1]))
         if (it + 1) % cfg.ckpt_every == 0 or last:
             save_checkpoint(ckpt_path, model, opt, cfg, it + 1, gen, history,
-                            elapsed0 + time.time() - t0)
+                            elapsed0 + time.time() - t0, ema)
             stream.pool = None  # renew after a checkpoint, so that a resumed run is identical
         if last:
             break
     bar.close()
-    summary = training_summary(cfg, model, it + 1, elapsed0 + time.time() - t0, history, device)
+    final = ema or model
+    summary = training_summary(dataclasses.asdict(cfg), final, it + 1,
+                               elapsed0 + time.time() - t0, history, device)
     path = Path(cfg.export) if cfg.export else out / "meta_filter.pt"
-    export(model, mcfg, path, summary)
+    export(final, mcfg, path, summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     tqdm.write(f"exported {path}")
-    return summary
-
-
-def training_summary(cfg: TrainConfig, model: MetaFilter, iters: int, wall_time_s: float,
-                     history: list, device) -> dict:
-    """What the exported model says about its training (``meta.json["training"]``)."""
-    return {
-        "preset": cfg.preset, "iters": iters, "batch_size": cfg.batch_size,
-        "wall_time_s": round(wall_time_s, 1), "device": str(device),
-        "threads": cfg.threads, "n_params": count_parameters(model), "target": cfg.target,
-        "seed": cfg.seed, "val_seed": cfg.val_seed,
-        "final_val": history[-1] if history else None, "history": history,
-        "train_config": dataclasses.asdict(cfg), "torch": torch.__version__,
-    }
-
-
-def export_checkpoint(ckpt: str | os.PathLike, path: str | os.PathLike) -> dict:
-    """Export the model of a checkpoint (e.g. of an interrupted run) with its summary."""
-    ck = load_checkpoint(Path(os.path.expanduser(str(ckpt))))
-    cfg = TrainConfig(**ck["cfg"])
-    # The model's own config when the checkpoint has it (presets may change between versions).
-    mcfg = ModelConfig(**ck["model_cfg"]) if "model_cfg" in ck else cfg.model_config()
-    model = MetaFilter(mcfg)
-    model.load_state_dict(ck["model"])
-    summary = training_summary(cfg, model, ck["iter"], ck["elapsed"], ck["history"],
-                               ck["cfg"]["device"])
-    export(model, mcfg, path, summary)
     return summary
 
 
@@ -359,10 +400,26 @@ def parse_args(argv=None) -> TrainConfig:
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         elif f.name == "preset":
             p.add_argument(flag, choices=sorted(PRESETS), default=default, help="model preset")
+        elif f.name == "inputs":
+            p.add_argument(flag, choices=INPUT_KINDS, default=default,
+                           help=f"input kind of the training prior (default: {default})")
         else:
             p.add_argument(flag, type=type(default), default=default, help=f"default: {default}")
     args = vars(p.parse_args(argv))
-    return TrainConfig(**args)
+    if args["resume"]:  # a continuation takes its run's config; only the stops are new
+        ckpt = Path(os.path.expanduser(args["out"])) / "ckpt.pt"
+        if not ckpt.exists():
+            p.error(f"--resume: no checkpoint at {ckpt}")
+        saved = load_checkpoint(ckpt)["cfg"]
+        given = {k: v for k, v in args.items() if v != p.get_default(k)}
+        keep = {"iters", "stop_at", "stop_minutes", "max_minutes", "progress", "export",
+                "threads"}
+        args = {**saved, **{k: v for k, v in given.items() if k in keep}, "resume": True}
+        args.pop("extra", None)
+    try:
+        return TrainConfig(**args)
+    except TypeError as e:
+        p.error(str(e))
 
 
 if __name__ == "__main__":
