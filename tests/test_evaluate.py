@@ -48,6 +48,19 @@ def rmse_loop(target: np.ndarray, x_hat: np.ndarray, j: int, k0: int = 0,
     return math.sqrt(sum(sq) / len(sq))
 
 
+def test_rmse_before_and_after_200_on_a_longer_stream(tmp_path):
+    path = make_set(tmp_path / "s.npz", 2, 260, seed=22)
+    m = ev.evaluate(path, tmp_path / "r", ["ekf_nominal"], progress=False, figures=False)
+    m = m["backends"]["ekf_nominal"]
+    data = load_experiments(path)
+    x_hat = np.load(tmp_path / "r" / "estimates.npz")["ekf_nominal"]
+    for j in range(2):
+        assert m["rmse_first200"]["x"][j] == pytest.approx(
+            rmse_loop(data["x"], x_hat, j, 0, 200), rel=1e-12)
+        assert m["rmse_after200"]["x"][j] == pytest.approx(
+            rmse_loop(data["x"], x_hat, j, 200), rel=1e-12)
+
+
 @pytest.mark.parametrize("backend", EKFS)
 def test_metrics_equal_an_independent_recomputation(tiny, backend):
     data, metrics, est, timings, _ = tiny
@@ -64,6 +77,8 @@ def test_metrics_equal_an_independent_recomputation(tiny, backend):
             abs_err = [abs(float(a) - float(b)) for a, b in
                        zip(data[target][..., j].ravel(), x_hat[..., j].ravel(), strict=True)]
             assert m["mae"][target][j] == pytest.approx(sum(abs_err) / len(abs_err), rel=1e-12)
+    unphysical = sum(not (0 < a <= 100 and b > 0) for a, b in x_hat.reshape(-1, 2).tolist())
+    assert m["n_unphysical"] == unphysical
     for j in range(2):
         inside = [abs(float(a) - float(b)) <= 1.96 * float(s) for a, b, s in
                   zip(data["x"][..., j].ravel(), x_hat[..., j].ravel(), x_std[..., j].ravel(),

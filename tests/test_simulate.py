@@ -171,3 +171,88 @@ def test_same_seed_same_set_other_seed_other_set():
     for key in ("u", "y", "x", "x_noiseless", "params"):
         assert torch.equal(a[key], b[key]), key
         assert not torch.allclose(a[key], c[key]), key
+
+
+# -- input kinds of plants in operation (SPEC 1.4) ---------------------------------------------
+def _interior_runs(u: np.ndarray):
+    """Hold lengths and levels of every channel of u (n, T, 2), the last (cut) run dropped,
+    and the first too (an operating input's rest is not a hold of its steps)."""
+    lengths, levels = [], []
+    for i in range(u.shape[0]):
+        for c in range(2):
+            ln, lv = _runs(u[i, :, c])
+            lengths.append(ln[1:-1])
+            levels.append(lv[1:-1])
+    return np.concatenate(lengths), np.concatenate(levels)
+
+
+def test_steps_have_uniform_levels_in_the_band_and_log_uniform_holds():
+    u = sim.sample_inputs(300, 3000, gen(31), sim.ClassPrior(inputs="steps")).numpy() - U_S
+    assert np.abs(u).max() <= 20.0
+    lengths, levels = _interior_runs(u)
+    assert lengths.min() >= 1 and lengths.max() <= 500
+    assert stats.kstest(levels / 20.0, stats.uniform(-1, 2).cdf).pvalue > ALPHA
+    # P(hold <= h) = log(h + 1) / log(501): floor of exp(U log 501). Holds are sampled
+    # independently, but longer ones are more often cut by the record's end (dropped here),
+    # so compare over short holds only, where that bias is negligible.
+    h = np.arange(1, 21)
+    p = np.diff(np.log(np.r_[1, h + 1])) / np.log(501)  # P(hold = h), h = 1..20
+    short = lengths[lengths <= 20]
+    counts = np.bincount(short, minlength=21)[1:]
+    assert stats.chisquare(counts, counts.sum() * p / p.sum()).pvalue > ALPHA
+
+
+def test_operating_rests_at_exactly_u_s_then_moves():
+    T = 1000
+    prior = sim.ClassPrior(inputs="operating")
+    u = sim.sample_inputs(200, T, gen(32), prior).numpy() - U_S
+    for i in range(len(u)):
+        at_rest = np.all(u[i] == 0.0, axis=1)
+        rest = int(np.argmin(at_rest))  # first sample off u_s
+        assert at_rest[:rest].all() and 0.1 * T - 1 <= rest <= 0.5 * T
+        assert np.abs(u[i, rest:]).max() <= 20.0 and not at_rest[rest:].all()
+
+
+def test_slow_prbs_has_its_amplitude_and_hold_range():
+    prior = sim.ClassPrior(inputs="slow_prbs", slow_amplitude=(10.0, 10.0), slow_hold=(10, 100))
+    u = sim.sample_inputs(100, 2000, gen(33), prior).numpy() - U_S
+    np.testing.assert_allclose(np.abs(u), 10.0, rtol=0, atol=1e-12)
+    lengths, levels = _interior_runs(u)
+    assert lengths.min() >= 10 and lengths.max() <= 100
+    assert stats.chisquare(np.bincount(lengths, minlength=101)[10:]).pvalue > ALPHA
+
+
+def test_mixture_draws_each_kind_in_its_share():
+    """The kinds are told apart by what only they do: the PRBS sits at exactly +/-20 with
+    holds <= 10, an operating input starts at exactly u_s (both channels)."""
+    n, T = 2000, 600
+    u = sim.sample_inputs(n, T, gen(34), sim.ClassPrior(inputs="mixture")).numpy() - U_S
+    weights = dict(sim.MIXTURE)
+    is_prbs = np.array([np.all(np.abs(np.abs(ui) - 20.0) < 1e-12)
+                        and _runs(ui[:, 0])[0][:-1].max() <= 10 for ui in u])
+    is_operating = np.all(u[:, 0] == 0.0, axis=1)
+    for found, kind in ((is_prbs, "prbs"), (is_operating, "operating")):
+        share = weights[kind] / sum(weights.values())
+        assert stats.binomtest(int(found.sum()), n, share).pvalue > ALPHA
+    assert np.abs(u).max() <= 20.0
+
+
+def test_sines_are_smooth_and_in_the_band():
+    u = sim.sample_inputs(50, 500, gen(35), sim.ClassPrior(inputs="sines")).numpy() - U_S
+    # amplitude >= band / 4 = 5, and 500 samples hold more than one period of the longest
+    assert np.abs(u).max() <= 20.0 and np.abs(u).max(axis=1).min() >= 5.0 * 0.99
+    # sample-to-sample change bounded by amplitude * 2 pi / shortest period
+    assert np.abs(np.diff(u, axis=1)).max() <= 20.0 * 2 * np.pi / 30.0 + 1e-9
+
+
+@pytest.mark.parametrize("kind", ["slow_prbs", "steps", "operating", "sines", "mixture"])
+def test_every_kind_keeps_the_physical_range_rejection(kind):
+    d = sim.sample_instances(100, 300, gen(36), sim.ClassPrior(inputs=kind))
+    for key in ("x", "x_noiseless"):
+        x = d[key].numpy()
+        assert (x[..., 0] > 0).all() and (x[..., 0] <= 100).all() and (x[..., 1] > 0).all()
+
+
+def test_an_unknown_kind_is_refused_with_the_known_ones():
+    with pytest.raises(ValueError, match="operating"):
+        sim.sample_inputs(2, 10, gen(1), sim.ClassPrior(inputs="chirp"))

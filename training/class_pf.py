@@ -15,6 +15,8 @@ cloud does not collapse to the few initial values that survive), then propagate 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from service import plant
@@ -128,8 +130,9 @@ class ClassParticleFilter:
         return np.minimum(np.searchsorted(np.cumsum(w), positions), N - 1)
 
 
-def main() -> None:
-    """Measure the filter's RMSE on a generated SPEC set (``--help``)."""
+def main(argv: list[str] | None = None) -> dict:
+    """Measure the filter's RMSE on an experiment set, or on one drawn like
+    ``training.dataset`` (``--help``)."""
     import argparse
     import json
     import time
@@ -137,35 +140,60 @@ def main() -> None:
     import torch
     from tqdm import tqdm
 
+    from training.io import load_experiments
     from training.simulate import sample_instances
 
     ap = argparse.ArgumentParser(
         prog="python -m training.class_pf",
-        description="RMSE of the class particle filter on instances drawn like "
-                    "`training.dataset --n N --T T --seed S` (true and noiseless state).")
-    ap.add_argument("--n", type=int, default=100, help="instances in the set")
-    ap.add_argument("--T", type=int, default=500, help="samples per instance")
-    ap.add_argument("--seed", type=int, default=1, help="seed of the set")
+        description="RMSE of the class particle filter (the Bayes filter of the class prior, "
+                    "the reference of what the class allows) on an experiment set of any "
+                    "input kind (--test-set), or on instances drawn like `training.dataset "
+                    "--n N --T T --seed S` (true and noiseless state).")
+    ap.add_argument("--test-set", default=None, help="experiment set (.npz, SPEC 4); "
+                    "without it the set is drawn from --n, --T, --seed (PRBS inputs)")
+    ap.add_argument("--n", type=int, default=100, help="instances in the drawn set")
+    ap.add_argument("--T", type=int, default=500, help="samples per drawn instance")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the drawn set")
     ap.add_argument("--limit", type=int, default=None, help="filter only the first L instances")
     ap.add_argument("--particles", type=int, default=20000, help="particles N")
     ap.add_argument("--jitter", type=float, default=0.001, help="parameter jitter (relative std)")
     ap.add_argument("--pf-seed", type=int, default=0, help="the filter's own seed")
-    args = ap.parse_args()
+    ap.add_argument("--split", type=int, default=200,
+                    help="also report the RMSE over k < SPLIT and k >= SPLIT (default 200)")
+    ap.add_argument("--json", default=None, help="also write the result to this file")
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    d = sample_instances(args.n, args.T, torch.Generator().manual_seed(args.seed))
-    n = min(args.limit or args.n, args.n)
+    if args.test_set:
+        d = {k: torch.as_tensor(v) for k, v in load_experiments(args.test_set).items()
+             if k in ("u", "y", "x", "x_noiseless")}
+        source = args.test_set
+    else:
+        d = sample_instances(args.n, args.T, torch.Generator().manual_seed(args.seed))
+        source = f"drawn: n={args.n} T={args.T} seed={args.seed}"
+    N, T = d["u"].shape[:2]
+    n = min(args.limit or N, N)
     u, y = d["u"][:n].numpy(), d["y"][:n].numpy()
-    x_hat = np.empty((n, args.T, 2))
+    x_hat = np.empty((n, T, 2))
     t0 = time.perf_counter()
     for i in tqdm(range(n), desc="class_pf", unit="inst"):
         pf = ClassParticleFilter(args.particles, seed=args.pf_seed, jitter=args.jitter)
-        x_hat[i] = [pf.step(u[i, k], y[i, k]).x_hat for k in range(args.T)]
-    ms = (time.perf_counter() - t0) / (n * args.T) * 1e3
-    rmse = {key: np.sqrt(((x_hat - d[key][:n].numpy()) ** 2).mean(axis=(0, 1))).tolist()
-            for key in ("x", "x_noiseless")}
-    print(json.dumps({"instances": n, "T": args.T, "set_seed": args.seed,
-                      "particles": args.particles, "jitter": args.jitter, "rmse": rmse,
-                      "ms_per_step": ms}, indent=2))
+        x_hat[i] = [pf.step(u[i, k], y[i, k]).x_hat for k in range(T)]
+    ms = (time.perf_counter() - t0) / (n * T) * 1e3
+
+    def rmse(k0: int, k1: int | None) -> dict:
+        return {key: np.sqrt(((x_hat[:, k0:k1] - d[key][:n, k0:k1].numpy()) ** 2)
+                             .mean(axis=(0, 1))).tolist() for key in ("x", "x_noiseless")}
+
+    out = {"set": source, "instances": n, "T": T, "particles": args.particles,
+           "jitter": args.jitter, "rmse": rmse(0, None), "ms_per_step": ms}
+    if 0 < args.split < T:
+        out[f"rmse_first{args.split}"] = rmse(0, args.split)
+        out[f"rmse_after{args.split}"] = rmse(args.split, None)
+    print(json.dumps(out, indent=2))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    return out
 
 
 if __name__ == "__main__":

@@ -1,6 +1,12 @@
 """Write an experiment set (SPEC 4) of instances drawn from the class (SPEC 1).
 
     python -m training.dataset --n 100 --T 500 --seed 1 --out test.npz
+    python -m training.dataset --n 50 --T 1000 --seed 3 --inputs operating --out op.npz
+
+``--inputs`` picks the kind of input (SPEC 1.4, :data:`training.simulate.INPUT_KINDS`): the
+paper's PRBS by default, or a slower and smaller PRBS, random level steps, a plant at rest
+at u_s that is then moved, smooth sinusoids (not in the training prior), or the training
+mixture; the kind's own options are ``--amplitude``, ``--hold-min`` and ``--hold-max``.
 
 The instances are drawn by :func:`training.simulate.sample_instances` with one generator
 ``torch.Generator(device).manual_seed(seed)``, in consecutive chunks of ``--chunk``
@@ -13,6 +19,7 @@ Prints a one-line JSON summary.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -22,13 +29,13 @@ from tqdm import tqdm
 
 from service import plant
 from training.io import save_experiments
-from training.simulate import sample_instances
+from training.simulate import DEFAULT_PRIOR, INPUT_KINDS, ClassPrior, sample_instances
 
 DEFAULT_CHUNK = 1000  # instances per simulator call: large batches are cheap per instance
 
 
 def make_set(n: int, T: int, seed: int, chunk: int = DEFAULT_CHUNK, device: str = "cpu",
-             progress: bool = True) -> tuple[dict, int]:
+             progress: bool = True, prior: ClassPrior = DEFAULT_PRIOR) -> tuple[dict, int]:
     """Draw ``n`` instances of length ``T``; return (float64 CPU tensors, n_rejected)."""
     if n < 1 or T < 1 or chunk < 1:
         raise ValueError(f"n, T and chunk must be >= 1, got n={n}, T={T}, chunk={chunk}")
@@ -39,12 +46,34 @@ def make_set(n: int, T: int, seed: int, chunk: int = DEFAULT_CHUNK, device: str 
               file=sys.stderr) as bar:
         for start in range(0, n, chunk):
             m = min(chunk, n - start)
-            got = sample_instances(m, T, gen, device=device)
+            got = sample_instances(m, T, gen, prior, device=device)
             n_rejected += got.pop("n_rejected")
             for key, val in got.items():
                 parts.setdefault(key, []).append(val.cpu())
             bar.update(m)
     return {key: torch.cat(vals) for key, vals in parts.items()}, n_rejected
+
+
+def input_prior(kind: str, amplitude: float | None = None, hold_min: int | None = None,
+                hold_max: int | None = None) -> ClassPrior:
+    """The class prior with inputs of ``kind`` and the kind's options (None: its default)."""
+    p = ClassPrior(inputs=kind)
+    if amplitude is not None and not amplitude > 0:
+        raise ValueError(f"--amplitude must be > 0, got {amplitude}")
+    changes: dict = {}
+    if kind == "prbs":
+        changes = {"prbs_amplitude": amplitude, "hold_min": hold_min, "hold_max": hold_max}
+    elif kind == "slow_prbs":
+        lo, hi = hold_min or p.slow_hold[0], hold_max or p.slow_hold[1]
+        changes = {"slow_hold": (lo, hi),
+                   "slow_amplitude": (amplitude, amplitude) if amplitude else None}
+    elif kind in ("steps", "operating", "sines"):
+        changes = {"band": amplitude, "step_hold_max": hold_max}
+    p = dataclasses.replace(p, **{k: v for k, v in changes.items() if v is not None})
+    for lo, hi in ((p.hold_min, p.hold_max), p.slow_hold, (1, p.step_hold_max)):
+        if not 1 <= lo <= hi:
+            raise ValueError(f"hold lengths need 1 <= hold-min <= hold-max, got {lo}..{hi}")
+    return p
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -67,18 +96,38 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
                         help=f"instances per simulator call (default {DEFAULT_CHUNK}); part of "
                              "what determines the set, keep it fixed to reproduce one")
+    parser.add_argument("--inputs", choices=INPUT_KINDS, default="prbs",
+                        help="input kind (default prbs, the paper's: +/-20 around u_s, holds "
+                             "2..10). slow_prbs: +/-10, holds 10..100; steps: levels uniform "
+                             "in u_s +/-20, holds log-uniform 1..500; operating: at rest at "
+                             "u_s for 10..50%% of T, then steps; sines: one sinusoid per "
+                             "channel, periods 30..400 s (not in the training prior); "
+                             "mixture: the training prior")
+    parser.add_argument("--amplitude", type=float, default=None,
+                        help="prbs and slow_prbs: the level +/-A around u_s; steps, "
+                             "operating, sines: the band u_s +/-A (default 20, slow_prbs 10)")
+    parser.add_argument("--hold-min", type=int, default=None,
+                        help="prbs and slow_prbs: shortest hold [samples]")
+    parser.add_argument("--hold-max", type=int, default=None,
+                        help="prbs and slow_prbs: longest hold; steps, operating: the "
+                             "longest of the log-uniform holds")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    try:
+        prior = input_prior(args.inputs, args.amplitude, args.hold_min, args.hold_max)
+    except ValueError as e:
+        parser.error(str(e))
 
     t0 = time.perf_counter()
     try:
         sets, n_rejected = make_set(args.n, args.T, args.seed, args.chunk, args.device,
-                                    progress=not args.quiet)
+                                    progress=not args.quiet, prior=prior)
     except ValueError as e:
         parser.error(str(e))
     save_experiments(args.out, {**sets, "Ts": plant.TS})
     summary = {
         "out": args.out, "n": args.n, "T": args.T, "seed": args.seed, "chunk": args.chunk,
+        "inputs": args.inputs,
         "device": args.device, "n_rejected": n_rejected,
         # rejected among the candidates drawn (the accepted surplus of a last round not counted)
         "rejected_fraction": round(n_rejected / (args.n + n_rejected), 4),

@@ -44,6 +44,7 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "meta_filter.pt
 DEFAULT_BACKENDS = ("meta_filter", "ekf_oracle", "ekf_augmented", "ekf_nominal")
 COVERAGE_Z = 1.96  # two-sided 95% interval of a Gaussian
 SPLIT_K = (50, 500)  # RMSE before/after these samples (the paper's ~50 s transient; n_ctx)
+LATE_K = 200  # RMSE before/after: how much the filter keeps identifying the plant late
 
 
 @dataclass(frozen=True)
@@ -197,7 +198,13 @@ def backend_metrics(data: dict, run: Run) -> dict:
         "mae": {t: _per_state(np.mean(np.abs(e), axis=(0, 1))) for t, e in err.items()},
         f"rmse_first{SPLIT_K[0]}": {t: _rmse(e[:, :SPLIT_K[0]]) for t, e in err.items()},
         f"rmse_after{SPLIT_K[0]}": {t: _rmse(e[:, SPLIT_K[0]:]) for t, e in err.items()},
+        # estimates no plant can have (SPEC 1.6): 0 < X2 <= 100, P2 > 0 (NaN counts)
+        "n_unphysical": int((~((x_hat[..., 0] > 0) & (x_hat[..., 0] <= 100)
+                               & (x_hat[..., 1] > 0))).sum()),
     }
+    if LATE_K < T:
+        m[f"rmse_first{LATE_K}"] = {t: _rmse(e[:, :LATE_K]) for t, e in err.items()}
+        m[f"rmse_after{LATE_K}"] = {t: _rmse(e[:, LATE_K:]) for t, e in err.items()}
     if SPLIT_K[1] < T:
         # Streams longer than n_ctx: the samples before it (past the transient) against after.
         a, b = SPLIT_K

@@ -112,16 +112,18 @@ def table(metrics: dict) -> str:
     """The results table (markdown) of ``metrics`` (see :func:`training.evaluate.evaluate`)."""
     after500 = metrics["T"] > 500
     head = ["backend", "RMSE x1 / x2", "RMSE noiseless x1 / x2", "MAE x1 / x2",
-            "RMSE k<50 x1 / x2", "RMSE k>=50 x1 / x2"]
+            "RMSE k<50 x1 / x2", "RMSE k>=50 x1 / x2", "RMSE k<200 x1 / x2",
+            "RMSE k>=200 x1 / x2"]
     head += ["RMSE 50<=k<500 x1 / x2", "RMSE k>=500 x1 / x2"] if after500 else []
-    head += ["95% coverage x1 / x2", "ms/step mean (p50, p99)", "failed"]
+    head += ["95% coverage x1 / x2", "unphysical", "ms/step mean (p50, p99)", "failed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, m in metrics["backends"].items():
         t = m["ms_per_step"]
         row = [f"`{name}`", _pair(m["rmse"]), _pair(m["rmse"], "x_noiseless"), _pair(m["mae"]),
-               _pair(m["rmse_first50"]), _pair(m["rmse_after50"])]
+               _pair(m["rmse_first50"]), _pair(m["rmse_after50"]),
+               _pair(m.get("rmse_first200")), _pair(m.get("rmse_after200"))]
         row += [_pair(m.get("rmse_50to500")), _pair(m.get("rmse_after500"))] if after500 else []
-        row += [_pair(m.get("coverage95")),
+        row += [_pair(m.get("coverage95")), str(m.get("n_unphysical", "-")),
                 f"{_f(t['mean'])} ({_f(t['p50'])}, {_f(t['p99'])})", str(m["n_failed"])]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
