@@ -2,7 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PORT ?= 8000
 
-.PHONY: test run lint report clean
+.PHONY: test run lint report reference clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -24,13 +24,32 @@ clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info
 
 # The figures in README.md: test sets (seeds distinct from training's 0 and validation's
-# 1000003), the evaluation of every backend, the 2000-sample streams and the latency bench.
+# 1000003), one per input kind (SPEC 1.4), the evaluation of every backend on each, the
+# 2000-sample streams and the latency bench. `make reference` adds the class's Bayes filter
+# (particle filter over the class prior) on the first 20 instances of each kind: slow.
 RUNS ?= runs
+KINDS := prbs operating slow_prbs steps sines
+SET_prbs := --inputs prbs --n 100 --T 500 --seed 1
+SET_operating := --inputs operating --n 50 --T 1000 --seed 3
+SET_slow_prbs := --inputs slow_prbs --n 50 --T 500 --seed 4
+SET_steps := --inputs steps --n 50 --T 500 --seed 5
+SET_sines := --inputs sines --n 50 --T 1000 --seed 6
 report: $(VENV)/.installed
-	$(PY) -m training.dataset --n 100 --T 500 --seed 1 --out $(RUNS)/test_T500_seed1.npz
-	$(PY) -m training.evaluate --test-set $(RUNS)/test_T500_seed1.npz --out $(RUNS)/eval_T500
+	for k in $(KINDS); do \
+		$(PY) -m training.dataset $(SET_$$k) --out $(RUNS)/test_$$k.npz --quiet && \
+		$(PY) -m training.evaluate --test-set $(RUNS)/test_$$k.npz --out $(RUNS)/eval_$$k \
+			--quiet || exit 1; \
+	done
 	$(PY) -m training.dataset --n 100 --T 2000 --seed 2 --out $(RUNS)/test_T2000_seed2.npz
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000_full \
 		--backends meta_filter,meta_filter_full_window --instances 0:20
+	$(PY) -m training.report_kinds $(addprefix $(RUNS)/eval_,$(KINDS)) > $(RUNS)/kinds.md
 	$(PY) -m service.bench --steps 2000 --json $(RUNS)/bench.json
+
+reference: $(VENV)/.installed
+	for k in $(KINDS); do \
+		$(PY) -m training.dataset $(SET_$$k) --out $(RUNS)/test_$$k.npz --quiet && \
+		$(PY) -m training.evaluate --test-set $(RUNS)/test_$$k.npz --out $(RUNS)/ref_$$k \
+			--backends class_pf,meta_filter --instances 0:20 --quiet --no-figures || exit 1; \
+	done

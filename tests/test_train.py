@@ -128,3 +128,28 @@ def test_cli_types_are_checked():
         parse_args(["--iters", "seven"])
     with pytest.raises(SystemExit):
         parse_args(["--preset", "huge"])
+
+
+def test_wsd_schedule_is_constant_then_decays_linearly():
+    cfg = TrainConfig(lr=1e-3, min_lr=1e-5, warmup=10, schedule="wsd", iters=100)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-4)
+    assert learning_rate(cfg, 50) == learning_rate(cfg, 10_000) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 50, decay_frac=0.5) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert learning_rate(cfg, 50, decay_frac=2.0) == pytest.approx(1e-5)
+
+
+def test_wsd_sitting_keeps_the_constant_rate_checkpoint_and_exports_the_decayed_branch(
+        tmp_path):
+    from training.export import load_checkpoint
+
+    cfg = tiny(tmp_path, iters=100_000, schedule="wsd", stop_minutes=0.06, decay_minutes=0.03,
+               val_every=10_000, ckpt_every=10_000)
+    summary = train(cfg)
+    ck = load_checkpoint(tmp_path / "run" / "ckpt.pt")
+    assert 0 < ck["iter"] < summary["iters"]  # the checkpoint is where the decay began
+    assert summary["weights"] == f"decayed branch from the checkpoint at iteration {ck['iter']}"
+    # a continuation takes the run's config from the checkpoint and goes on from there
+    again = parse_args(["--out", str(tmp_path / "run"), "--resume", "--stop-at",
+                        str(ck["iter"] + 3), "--no-progress"])
+    assert again.schedule == "wsd" and again.iters == 100_000 and again.stop_at == ck["iter"] + 3
+    assert train(again)["iters"] == ck["iter"] + 3

@@ -95,6 +95,12 @@ class TrainConfig:
     max_minutes: float = 0.0  # > 0: stop after this wall time (then checkpoint and export)
     stop_at: int = 0  # > 0: stop at this iteration (split a run over sessions; --resume goes on)
     stop_minutes: float = 0.0  # > 0: stop after this wall time, schedule untouched (--resume)
+    # cosine: warmup, cosine decay over ``iters`` (or ``max_minutes``). wsd: warmup, then a
+    # constant rate (the run can go on over any number of sittings); each sitting's last
+    # ``decay_minutes`` of ``stop_minutes`` decay it linearly to min_lr on a branch that is
+    # exported, while the checkpoint keeps the constant-rate state a continuation resumes.
+    schedule: str = "cosine"
+    decay_minutes: float = 0.0
     ckpt_every: int = 500
     progress: bool = True
     extra: dict = field(default_factory=dict)  # free-form notes saved with the model
@@ -242,8 +248,11 @@ def losses(model: MetaFilter, w: torch.Tensor, x: torch.Tensor, weights: torch.T
     return mse + nll + aux_weight * aux, mse, nll, aux, mean
 
 
-def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
-    """Linear warmup, then cosine decay to ``min_lr``.
+def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0,
+                  decay_frac: float | None = None) -> float:
+    """Linear warmup, then cosine decay to ``min_lr``; with ``schedule`` wsd a constant rate
+    that decays linearly to ``min_lr`` as ``decay_frac`` (share of the decay branch done)
+    goes from 0 to 1.
 
     The decay follows whichever runs out first, iterations or the ``max_minutes`` budget
     (``time_frac`` is the share of it used), so a run cut by its wall-time budget still ends
@@ -251,6 +260,9 @@ def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0) -> float:
     """
     if it < cfg.warmup:
         return cfg.lr * (it + 1) / cfg.warmup
+    if cfg.schedule == "wsd":
+        f = 0.0 if decay_frac is None else min(1.0, decay_frac)
+        return cfg.lr + (cfg.min_lr - cfg.lr) * f
     progress = max((it - cfg.warmup) / max(1, cfg.iters - cfg.warmup), time_frac)
     progress = min(1.0, progress)
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
@@ -344,13 +356,28 @@ def train(cfg: TrainConfig) -> dict:
     t0 = time.time()
     deadline = t0 + cfg.max_minutes * 60 if cfg.max_minutes > 0 else math.inf
     stop_time = t0 + cfg.stop_minutes * 60 if cfg.stop_minutes > 0 else math.inf
+    decay_s = cfg.decay_minutes * 60 if cfg.schedule == "wsd" else 0.0
+    decay_at = stop_time - decay_s if decay_s > 0 else math.inf
+    decay_t0: float | None = None  # when the decay branch started
+    decay_it = None
     bar = tqdm(range(start_it, cfg.iters), initial=start_it, total=cfg.iters,
                disable=not cfg.progress, dynamic_ncols=True)
     it = start_it
     model.train()
     for it in bar:
-        time_frac = (time.time() - t0) / (deadline - t0) if deadline < math.inf else 0.0
-        lr = learning_rate(cfg, it, time_frac)
+        now = time.time()
+        if decay_t0 is None and now >= decay_at:
+            # The constant-rate state is the run's checkpoint: a continuation resumes from
+            # here; the decayed branch that follows is only exported.
+            save_checkpoint(ckpt_path, model, opt, cfg, it, gen, history,
+                            elapsed0 + now - t0, ema)
+            stream.pool = None
+            decay_t0, decay_it = now, it
+            tqdm.write(json.dumps({"iter": it, "decay": f"to {cfg.min_lr} over "
+                                   f"{cfg.decay_minutes} min; checkpoint kept at {it}"}))
+        time_frac = (now - t0) / (deadline - t0) if deadline < math.inf else 0.0
+        decay_frac = None if decay_t0 is None else (now - decay_t0) / decay_s
+        lr = learning_rate(cfg, it, time_frac, decay_frac)
         for group in opt.param_groups:
             group["lr"] = lr
         w, x, gap_at, params = (a.to(device) for a in stream.next(cfg.batch_size))
@@ -366,20 +393,24 @@ def train(cfg: TrainConfig) -> dict:
         now = time.time()
         last = (it + 1 == cfg.iters or it + 1 == cfg.stop_at or now > deadline
                 or now > stop_time)
+        # the exported weights: the decayed branch itself, else the weight average
+        final = model if decay_t0 is not None else (ema or model)
         if (it + 1) % cfg.val_every == 0 or last:
-            scores = evaluate_val(ema or model, val, device, weights, cfg.aux_weight)
+            scores = evaluate_val(final, val, device, weights, cfg.aux_weight)
             history.append({"iter": it + 1, "time_s": elapsed0 + now - t0, **scores})
             tqdm.write(json.dumps(history[-1]))
-        if (it + 1) % cfg.ckpt_every == 0 or last:
+        if decay_t0 is None and ((it + 1) % cfg.ckpt_every == 0 or last):
             save_checkpoint(ckpt_path, model, opt, cfg, it + 1, gen, history,
                             elapsed0 + time.time() - t0, ema)
             stream.pool = None  # renew after a checkpoint, so that a resumed run is identical
         if last:
             break
     bar.close()
-    final = ema or model
+    final = model if decay_t0 is not None else (ema or model)
     summary = training_summary(dataclasses.asdict(cfg), final, it + 1,
                                elapsed0 + time.time() - t0, history, device)
+    if decay_it is not None:
+        summary["weights"] = f"decayed branch from the checkpoint at iteration {decay_it}"
     path = Path(cfg.export) if cfg.export else out / "meta_filter.pt"
     export(final, mcfg, path, summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -400,6 +431,9 @@ def parse_args(argv=None) -> TrainConfig:
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         elif f.name == "preset":
             p.add_argument(flag, choices=sorted(PRESETS), default=default, help="model preset")
+        elif f.name == "schedule":
+            p.add_argument(flag, choices=("cosine", "wsd"), default=default,
+                           help="learning-rate schedule (default: cosine; see above)")
         elif f.name == "inputs":
             p.add_argument(flag, choices=INPUT_KINDS, default=default,
                            help=f"input kind of the training prior (default: {default})")
@@ -412,8 +446,8 @@ def parse_args(argv=None) -> TrainConfig:
             p.error(f"--resume: no checkpoint at {ckpt}")
         saved = load_checkpoint(ckpt)["cfg"]
         given = {k: v for k, v in args.items() if v != p.get_default(k)}
-        keep = {"iters", "stop_at", "stop_minutes", "max_minutes", "progress", "export",
-                "threads"}
+        keep = {"iters", "stop_at", "stop_minutes", "decay_minutes", "max_minutes",
+                "progress", "export", "threads"}
         args = {**saved, **{k: v for k, v in given.items() if k in keep}, "resume": True}
         args.pop("extra", None)
     try:
