@@ -15,7 +15,7 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
 run: $(VENV)/.installed
-	$(VENV)/bin/uvicorn service.app:app --host 127.0.0.1 --port $(PORT)
+	$(VENV)/bin/uvicorn service.app:app --host 127.0.0.1 --port $(PORT) --timeout-graceful-shutdown 3
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

@@ -2,7 +2,9 @@
 
 Startup, in order: settings (``EVAP_*`` environment variables), metrics, backends (EKFs,
 and the meta-filter model if the file loads), the session store and its micro-batchers,
-the Zenoh bridge, the idle-eviction task. Shutdown closes them in reverse order.
+the Zenoh bridge and the event hub (the store's estimate listeners: each estimate fans out
+once, to Zenoh and to the ``/sessions/{id}/events`` readers), the idle-eviction task. Shutdown
+closes them in reverse order.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ from fastapi import FastAPI
 
 from service.backends import Backends
 from service.errors import install_handlers
+from service.events import EventHub
 from service.metrics import Metrics
-from service.routers import health, sessions
+from service.routers import dashboard, events, health, sessions
 from service.sessions import SessionStore
 from service.settings import Settings
 from service.zenoh_bridge import ZenohBridge
@@ -42,18 +45,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         backends = Backends(s, metrics)
         await backends.start(loop)
         bridge = ZenohBridge(s, metrics) if s.zenoh else None
-        store = SessionStore(s, backends, metrics,
-                             on_estimate=bridge.publish_estimate if bridge else None)
+        hub = EventHub(s, metrics)
+        store = SessionStore(s, backends, metrics)
+        if bridge is not None:
+            store.estimate_listeners.append(bridge.publish_estimate)
+        store.estimate_listeners.append(hub.publish)
+        store.close_listeners.append(hub.session_closed)
         store.start()
         if bridge is not None:
             await bridge.start(store)
         evictor = loop.create_task(_evict_forever(store, min(1.0, s.idle_timeout_s / 4)))
         app.state.settings, app.state.metrics, app.state.backends = s, metrics, backends
-        app.state.store, app.state.bridge = store, bridge
+        app.state.store, app.state.bridge, app.state.events = store, bridge, hub
         try:
             yield
         finally:
             evictor.cancel()
+            hub.end_all("the service shut down")
             if bridge is not None:
                 await bridge.close()
             await store.close()
@@ -65,6 +73,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(sessions.router)
     app.include_router(health.router)
+    app.include_router(events.router)
+    dashboard.install(app)
     return app
 
 

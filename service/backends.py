@@ -11,11 +11,14 @@ thread-safe) is ever called from.
   session's 19 parameters (nominal by default). ``step_many`` steps them one by one.
 - ``meta_filter``: a stream of the TorchScript meta-filter engine; ``step_many`` is ONE batched
   model call for all the sessions in it. The model learns the plant in context, so it takes
-  no parameters. If the model file is missing the service runs without it.
+  no parameters. If the model file is missing the service runs without it. Each of its
+  estimates carries ``in_support`` (:mod:`service.support`: the input within the range the
+  model was trained on).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -33,6 +36,7 @@ from service.errors import (
 from service.filters.base import Estimate
 from service.metrics import Metrics
 from service.settings import Settings
+from service.support import InputSupport, read_input_support
 
 log = logging.getLogger("evap.backends")
 
@@ -53,6 +57,7 @@ class Backend:
     max_batch: int = 256
     per_session: int = 64
     inline = False  # step on the event loop itself (for steps of microseconds)
+    input_support: InputSupport | None = None  # meta_filter: the inputs its model knows
 
     def __init__(self, metrics: Metrics):
         self.metrics = metrics
@@ -149,6 +154,7 @@ class MetaBackend(Backend):
                                             max_streams=self._settings.max_sessions,
                                             threads=self._settings.threads)
         self.n_ctx = int(self.engine.n_ctx)
+        self.input_support = read_input_support(self.engine.meta)
 
     def check_params(self, params):
         if params:
@@ -167,7 +173,10 @@ class MetaBackend(Backend):
         self.engine.close(stream)
 
     def step_many(self, filters, U, Y):
-        return self.engine.step_many(filters, U, Y)
+        out = self.engine.step_many(filters, U, Y)
+        inside = self.input_support.contains(np.asarray(U, dtype=np.float64))
+        return [dataclasses.replace(r, in_support=bool(ok)) if isinstance(r, Estimate) else r
+                for r, ok in zip(out, inside, strict=True)]
 
 
 class Backends:

@@ -38,6 +38,14 @@ class Metrics:
                                      ["reason"], registry=r)
         self.zenoh_published = Counter("evap_zenoh_published", "Zenoh messages published",
                                        ["topic"], registry=r)
+        self.outside_support = Counter(
+            "evap_outside_support", "estimates whose input lay outside the model's support",
+            ["backend"], registry=r)
+        self.event_readers = Gauge("evap_event_readers", "open /sessions/{id}/events streams",
+                                   registry=r)
+        self.events_dropped = Counter(
+            "evap_events_dropped", "server-sent events dropped: a reader's queue was full",
+            registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -49,6 +49,9 @@ class EstimateOut(BaseModel):
     k: int
     x_hat: list[float]
     x_std: list[float]
+    in_support: bool | None = Field(
+        None, description="meta_filter only: the sample's input u lies in the range the model "
+                          "was trained on (bounds inclusive); false: the estimate extrapolates")
 
 
 class EstimatesOut(BaseModel):
@@ -63,12 +66,66 @@ class SessionOut(BaseModel):
     k: int = Field(description="index of the last applied sample; -1 before the first")
 
 
+class InputSupportOut(BaseModel):
+    u_low: list[float]
+    u_high: list[float]
+    source: str = Field(description="'model' (its meta.json) or 'default' (u_s +/- 20)")
+
+
 class SessionInfo(SessionOut):
     created_at: float = Field(description="Unix time [s]")
     last_seen_at: float = Field(description="Unix time [s] of creation or the last sample")
     pending: int = Field(description="samples queued, not yet applied")
     estimate: EstimateOut | None = Field(None, description="the last estimate")
+    input_support: InputSupportOut | None = Field(
+        None, description="meta_filter: the input range the model was trained on")
+    n_outside_support: int | None = Field(
+        None, description="meta_filter: samples applied whose input lay outside that range")
 
 
 class SessionList(BaseModel):
     sessions: list[str]
+
+
+class SessionSummary(BaseModel):
+    """One row of the dashboard's session list."""
+
+    session_id: str
+    backend: str
+    k: int
+    samples_per_s: float = Field(description="samples received per second over the last 10 s")
+    estimate: EstimateOut | None = Field(None, description="the last estimate")
+    n_outside_support: int | None = Field(
+        None, description="meta_filter: samples applied whose input lay outside the support")
+
+
+class SessionPage(BaseModel):
+    total: int = Field(description="open sessions")
+    matched: int = Field(description="sessions that match the filter")
+    offset: int
+    limit: int
+    sessions: list[SessionSummary]
+
+
+class History(BaseModel):
+    """The session's ring buffer, oldest first: sample ``k0 + i`` is row i."""
+
+    k0: int
+    u: list[list[float]]
+    y: list[float]
+    x_hat: list[list[float]]
+    x_std: list[list[float]]
+    in_support: list[bool] | None = Field(None, description="meta_filter only")
+
+
+class SessionViewInfo(SessionInfo):
+    samples_per_s: float
+
+
+class SessionView(BaseModel):
+    """What the dashboard's session page draws; an unknown session is ``found: false``."""
+
+    found: bool
+    detail: str | None = None
+    session: SessionViewInfo | None = None
+    history: History | None = None

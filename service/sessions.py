@@ -2,13 +2,18 @@
 
 A session holds its backend and parameters, its filter (opened in the backend's worker
 thread), the FIFO of queued sample jobs, the sample counter ``k`` (index of the last applied
-sample, -1 before the first), the last estimate, a ring buffer of the last ``n_ctx`` samples,
-and its creation and last-seen times. Only the event loop touches a :class:`Session`; only the
-backend's single worker thread touches its filter. That single consumer of the per-session
+sample, -1 before the first), the last estimate, a ring buffer of the last ``n_ctx`` samples
+with their estimates (what the dashboard plots), its sample rate, the count of its samples
+outside the model's input support (``meta_filter``), and its creation and last-seen times.
+Only the event loop touches a :class:`Session`; only the backend's single worker thread touches
+its filter. That single consumer of the per-session
 FIFO is the session's lock: its samples are applied one at a time, in arrival order, whichever
 transport brought them. Memory per session is bounded (``max_pending`` queued samples, the
 ring buffer, the filter's own bounded state); the number of sessions is bounded
 (``max_sessions``) and idle sessions are evicted after ``idle_timeout_s``.
+
+Every committed estimate goes, once, to the store's ``estimate_listeners`` (the Zenoh bridge,
+the event hub of ``/sessions/{id}/events``); every removed session to its ``close_listeners``.
 """
 
 from __future__ import annotations
@@ -43,27 +48,76 @@ from service.settings import Settings
 log = logging.getLogger("evap.sessions")
 
 DEFAULT_WINDOW = 500  # ring-buffer length for backends without a context length
+RATE_WINDOW_S = 10  # the sample rate is measured over the last 10 s
 
 
 class Ring:
-    """The last ``n`` samples ``(u1, u2, y)`` in a preallocated (n, 3) array."""
+    """The last ``n`` samples and their estimates in a preallocated (n, 8) array, one row
+    ``(u1, u2, y, x1, x2, std1, std2, in_support)``; ``in_support`` is 1, 0 or NaN (the
+    backend does not say). 32 KB per session at n = 500."""
+
+    COLUMNS = 8
 
     def __init__(self, n: int):
-        self._a = np.zeros((n, 3))
+        self._a = np.zeros((n, self.COLUMNS))
         self._count = 0
 
-    def push(self, u: np.ndarray, y: np.ndarray) -> None:
+    def push(self, u: np.ndarray, y: np.ndarray, est: Estimate) -> None:
         row = self._a[self._count % len(self._a)]
-        row[:2], row[2] = u, y[0]
+        row[:2], row[2], row[3:5], row[5:7] = u, y[0], est.x_hat, est.x_std
+        row[7] = np.nan if est.in_support is None else float(est.in_support)
         self._count += 1
 
     def __len__(self) -> int:
         return min(self._count, len(self._a))
 
     def array(self) -> np.ndarray:
-        """(len, 3) copy, oldest first."""
+        """(len, 8) copy, oldest first."""
         n, i = len(self._a), self._count % len(self._a)
         return self._a[:self._count].copy() if self._count < n else np.roll(self._a, -i, 0)
+
+    def last(self) -> np.ndarray:
+        """The newest row (8,) (a view); only when ``len(self) > 0``."""
+        return self._a[(self._count - 1) % len(self._a)]
+
+
+class RateMeter:
+    """Samples per second over the last ``window_s`` seconds, from the samples' arrival times.
+
+    One counter per whole second in a ring (bounded state, O(1) per sample): the rate is the
+    count of the last ``window_s`` seconds (the current one partly elapsed) over the time they
+    cover, or over the time since the first sample when that is shorter (at least 1 s, so a
+    first burst does not read as an absurd rate).
+    """
+
+    def __init__(self, window_s: int = RATE_WINDOW_S):
+        self._counts = [0] * window_s
+        self._second: int | None = None  # the whole second the newest counter holds
+        self._first: float | None = None  # arrival time of the first sample
+
+    def _advance(self, second: int) -> None:
+        if self._second is None:
+            self._second = second
+            return
+        w = len(self._counts)
+        for s in range(self._second + 1, min(second, self._second + w) + 1):
+            self._counts[s % w] = 0  # seconds without samples since the newest counter
+        self._second = max(self._second, second)
+
+    def add(self, t: float, n: int = 1) -> None:
+        if self._first is None:
+            self._first = t
+        second = int(t)
+        self._advance(second)
+        if second > self._second - len(self._counts):  # not older than the window
+            self._counts[second % len(self._counts)] += n
+
+    def rate(self, now: float) -> float:
+        if self._first is None:
+            return 0.0
+        self._advance(int(now))
+        covered = len(self._counts) - 1 + (now - int(now))
+        return sum(self._counts) / max(1.0, min(covered, now - self._first))
 
 
 @dataclass(eq=False)
@@ -78,6 +132,8 @@ class Session:
     filter: Any = None  # set once opened in the backend's worker thread
     k: int = -1
     last: Estimate | None = None
+    n_outside_support: int = 0  # samples whose input lay outside the model's input support
+    rate: RateMeter = field(default_factory=RateMeter)
     queue: deque[Job] = field(default_factory=deque)
     busy: bool = False  # samples of it are in a round right now
     closed: str | None = None  # why it was closed, once closed
@@ -85,7 +141,9 @@ class Session:
 
     def commit(self, est: Estimate, u: np.ndarray, y: np.ndarray) -> None:
         self.k, self.last = est.k, est
-        self.window.push(u, y)
+        self.window.push(u, y, est)
+        if est.in_support is False:
+            self.n_outside_support += 1
 
     @property
     def pending(self) -> int:
@@ -102,13 +160,37 @@ class Session:
         return out
 
     def info(self) -> dict:
-        return {**self.describe(), "created_at": self.created_at,
-                "last_seen_at": self.last_seen_at, "pending": self.pending,
-                "estimate": None if self.last is None else estimate_dict(self.last)}
+        out = {**self.describe(), "created_at": self.created_at,
+               "last_seen_at": self.last_seen_at, "pending": self.pending,
+               "estimate": None if self.last is None else estimate_dict(self.last)}
+        support = self.backend.input_support
+        if support is not None:
+            out["input_support"] = support.as_dict()
+            out["n_outside_support"] = self.n_outside_support
+        return out
+
+    def summary(self, now: float) -> dict:
+        """One row of the dashboard's session list (``now``: ``time.monotonic()``)."""
+        out = {"session_id": self.id, "backend": self.backend.name, "k": self.k,
+               "samples_per_s": round(self.rate.rate(now), 3),
+               "estimate": None if self.last is None else estimate_dict(self.last)}
+        if self.backend.input_support is not None:
+            out["n_outside_support"] = self.n_outside_support
+        return out
 
 
 def estimate_dict(est: Estimate) -> dict:
-    return {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
+    """An estimate as the REST API answers it; ``in_support`` only where the backend says."""
+    out = {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
+    if est.in_support is not None:
+        out["in_support"] = est.in_support
+    return out
+
+
+def estimate_payload(session_id: str, backend: str, est: Estimate) -> dict:
+    """The JSON of one estimate on Zenoh (``evap/<id>/x_hat``) and on ``/sessions/{id}/events``:
+    one builder, so the two streams carry the same object."""
+    return {"session_id": session_id, **estimate_dict(est), "backend": backend}
 
 
 class SessionStore:
@@ -120,7 +202,12 @@ class SessionStore:
         self.backends = backends
         self.metrics = metrics
         self._sessions: dict[str, Session] = {}
-        self.batchers = {b.name: MicroBatcher(b, metrics, on_estimate)
+        self.estimate_listeners: list[Callable[[Session, Estimate], None]] = (
+            [on_estimate] if on_estimate is not None else [])
+        self.close_listeners: list[Callable[[Session], None]] = []
+        self._outside = {b.name: metrics.outside_support.labels(backend=b.name)
+                         for b in backends.all()}
+        self.batchers = {b.name: MicroBatcher(b, metrics, self._estimated)
                          for b in backends.all()}
         self._closing = False
 
@@ -133,6 +220,25 @@ class SessionStore:
     def start(self) -> None:
         for b in self.batchers.values():
             b.start()
+
+    def _estimated(self, s: Session, est: Estimate) -> None:
+        """Event loop: ``est`` has just been committed to ``s``; count it, fan it out once."""
+        if est.in_support is False:
+            self._outside[s.backend.name].inc()
+        for listener in self.estimate_listeners:
+            try:
+                listener(s, est)
+            except Exception:  # one listener's failure must not stop the others or the round
+                log.exception("estimate listener %r failed", listener)
+
+    def page(self, offset: int, limit: int, query: str = "") -> tuple[int, list[Session]]:
+        """Sessions in creation order whose id or backend contains ``query`` (any case):
+        their number and the ``limit`` of them from ``offset``."""
+        q = query.lower()
+        matched = [s for s in self._sessions.values()
+                   if q in s.id.lower() or q in s.backend.name] if q \
+            else list(self._sessions.values())
+        return len(matched), matched[offset:offset + limit]
 
     # --- creation and lookup ------------------------------------------------------------
     def create(self, backend: str | None = None, params: dict | None = None,
@@ -184,6 +290,9 @@ class SessionStore:
         except KeyError:
             raise UnknownSessionError(f"no session {sid!r}") from None
 
+    def find(self, sid: str) -> Session | None:
+        return self._sessions.get(sid)
+
     def get_or_create(self, sid: str) -> Session:
         """The session ``sid``, created with the default backend if unknown (Zenoh path)."""
         s = self._sessions.get(sid)
@@ -204,6 +313,7 @@ class SessionStore:
         job = Job(s, U, Y, transport, asyncio.get_running_loop().create_future())
         s.queue.append(job)
         s.last_seen, s.last_seen_at = job.arrived, time.time()
+        s.rate.add(job.arrived, n)
         batcher = self.batchers[s.backend.name]
         if s.filter is not None and len(s.queue) == 1:
             batcher.step_now(s)  # inline backends step at once; the others are scheduled
@@ -233,6 +343,11 @@ class SessionStore:
             fut = asyncio.get_running_loop().run_in_executor(s.backend.executor,
                                                             s.backend.close, f)
             fut.add_done_callback(_retrieve)
+        for listener in self.close_listeners:
+            try:
+                listener(s)
+            except Exception:
+                log.exception("close listener %r failed", listener)
 
     def evict_idle(self, now: float | None = None) -> int:
         """Close the sessions without queued samples idle for ``idle_timeout_s``."""

@@ -49,6 +49,11 @@ class Settings(BaseSettings):
     max_microbatch: int = Field(256, ge=1, description="meta_filter: sessions in one call at most")
     threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's)")
     zenoh_queue: int = Field(65536, ge=1, description="pending Zenoh publications at most")
+    # At least max_batch_samples: one POSTed batch of an inline (EKF) session is committed
+    # at once, before any reader gets a turn, and a reader that keeps up must lose none of it.
+    events_queue: int = Field(
+        1024, ge=1, description="/sessions/{id}/events: events queued per reader at most")
+    max_event_readers: int = Field(256, ge=1, description="open event streams at most")
 
     @field_validator("zenoh_mode", mode="before")
     @classmethod

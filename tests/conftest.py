@@ -3,6 +3,7 @@ loopback (explicit tcp/127.0.0.1 endpoints, multicast scouting off), seeded expe
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -76,7 +77,8 @@ def start_server(log_dir: Path, **env: str) -> Server:
     log_path = log_dir / f"uvicorn-{port}.log"
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
-         "--port", str(port), "--log-level", "warning", "--no-access-log"],
+         "--port", str(port), "--log-level", "warning", "--no-access-log",
+         "--timeout-graceful-shutdown", "5"],  # an open event stream must not hold shutdown
         cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **full},
         stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
     server = Server(f"http://127.0.0.1:{port}", zenoh_endpoint, proc, log_path)
@@ -149,3 +151,67 @@ def reference_estimates(backend: str, params: np.ndarray | None, u: np.ndarray,
     data = {"u": u[None], "y": y[None], "params": np.zeros((1, 19))}  # params: see make
     run = run_backend(backend, lambda _: cls(params), data, progress=False)
     return run.x_hat[0], run.x_std[0]
+
+
+def metric(text: str, sample: str) -> float:
+    """The value of one Prometheus sample (``'name{label="v"}'``) in /metrics text; 0 if absent."""
+    for line in text.splitlines():
+        if line.startswith(sample + " "):
+            return float(line.rpartition(" ")[2])
+    return 0.0
+
+
+@contextlib.contextmanager
+def zenoh_peer(server: Server, key: str = "evap/*/x_hat"):
+    """A Zenoh peer connected to ``server`` with everything on ``key`` queued as ``(key, JSON)``;
+    entered once the service knows its subscriber (the service drops what it publishes before
+    that): an estimate of a probe EKF session, fed over HTTP, came through."""
+    import queue
+
+    import zenoh
+
+    with zenoh.open(zenoh_config([server.zenoh_endpoint])) as session:
+        inbox: queue.Queue = queue.Queue()
+        sub = session.declare_subscriber(
+            key, lambda s: inbox.put((str(s.key_expr), json.loads(s.payload.to_bytes()))))
+        with httpx.Client(base_url=server.url, timeout=30.0) as http:
+            probe = http.post("/sessions", json={"backend": "ekf"}).json()["session_id"]
+
+            def arrived() -> bool:
+                http.post(f"/sessions/{probe}/samples", json={"u": [191.7, 215.9], "y": [49.7]})
+                time.sleep(0.1)
+                return not inbox.empty()
+
+            wait_for(arrived, timeout=30.0, what="the service to see our subscriber")
+            http.delete(f"/sessions/{probe}")
+            while not inbox.empty():
+                inbox.get()
+        try:
+            yield session, inbox
+        finally:
+            sub.undeclare()
+
+
+def take(q, n: int, accept: Callable[[object], bool], timeout: float = 60.0,
+         what: str = "items") -> list:
+    """The next ``n`` items of queue ``q`` that ``accept`` takes (the others are dropped)."""
+    import queue
+
+    out, deadline = [], time.monotonic() + timeout
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AssertionError(f"got {len(out)} of {n} {what}")
+        try:
+            item = q.get(timeout=min(left, 0.5))
+        except queue.Empty:
+            continue
+        if accept(item):
+            out.append(item)
+    return out
+
+
+def messages_on(inbox, key: str, n: int, timeout: float = 60.0) -> list[dict]:
+    """The next ``n`` messages of a :func:`zenoh_peer` inbox on ``key`` (others skipped)."""
+    got = take(inbox, n, lambda item: item[0] == key, timeout, f"messages on {key}")
+    return [msg for _, msg in got]

@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import json
 import queue
-import time
 
 import httpx
 import numpy as np
 import pytest
 import zenoh
-from conftest import experiments, reference_estimates, wait_for, zenoh_config
+from conftest import experiments, messages_on, reference_estimates, wait_for, zenoh_config
 
 from service.settings import Settings
 from service.zenoh_bridge import build_config
@@ -53,18 +52,7 @@ def peer(zserver):
 
 def _collect(inbox: queue.Queue, key: str, n: int, timeout: float = 60.0) -> list[dict]:
     """The next ``n`` messages on ``key`` (others are skipped)."""
-    out, deadline = [], time.monotonic() + timeout
-    while len(out) < n:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError(f"got {len(out)} of {n} messages on {key}")
-        try:
-            k, msg = inbox.get(timeout=left)
-        except queue.Empty:
-            continue
-        if k == key:
-            out.append(msg)
-    return out
+    return messages_on(inbox, key, n, timeout)
 
 
 def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -10,11 +10,16 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Estimate:
-    """``x_hat[k|k]`` (2,) and its per-state standard deviation ``x_std`` (2,), raw units."""
+    """``x_hat[k|k]`` (2,) and its per-state standard deviation ``x_std`` (2,), raw units.
+
+    ``in_support``: whether the sample's input lay in the range the model was trained on
+    (set by the meta-filter backend; ``None`` for filters that carry the plant model).
+    """
 
     k: int
     x_hat: np.ndarray
     x_std: np.ndarray
+    in_support: bool | None = None
 
 
 class StreamingFilter(Protocol):

@@ -1,0 +1,32 @@
+"""``GET /sessions/{id}/events``: the session's estimates as server-sent events."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from starlette.background import BackgroundTask
+from starlette.responses import StreamingResponse
+
+from service.events import EventHub
+from service.routers.deps import StoreDep
+
+router = APIRouter(tags=["events"])
+
+
+@router.get("/sessions/{session_id}/events", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}},
+                             "description": "one event per estimate, the JSON of Zenoh"},
+                       404: {"description": "unknown session"},
+                       503: {"description": "too many event streams open"}})
+async def session_events(session_id: str, request: Request, store: StoreDep,
+                         with_sample: bool = False) -> StreamingResponse:
+    """Every estimate of the session from now on, in order, whichever transport brought its
+    sample: ``data:`` is the JSON published on ``evap/<id>/x_hat`` (with ``?with_sample=1``
+    also the sample's ``u`` and ``y``). A reader that falls behind loses the oldest queued
+    events (``event: dropped``, with its running total); the stream ends with
+    ``event: closed`` when the session is deleted or evicted."""
+    hub: EventHub = request.app.state.events
+    reader = hub.open(store.get(session_id), with_sample)
+    # The background task also forgets a reader whose body never started (client gone).
+    return StreamingResponse(hub.stream(reader), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+                             background=BackgroundTask(hub.close, reader))

@@ -1,0 +1,64 @@
+"""The meta-filter's input support: the range of inputs ``u`` its model was trained on.
+
+A model file's ``meta.json`` may carry ``"input_support": {"u_low": [l1, l2], "u_high": [h1,
+h2]}``. Models without it (trained before the key existed) were trained on the band of SPEC
+1.4, ``u_s +/- 20`` per channel, which is the fallback. An estimate for an input outside the
+range (bounds inclusive) is flagged ``in_support: false``: the service still answers, but the
+network is extrapolating.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from service import plant
+
+BAND = 20.0  # SPEC 1.4: the training inputs' levels lie in u_s +/- 20 per channel
+
+
+@dataclass(frozen=True)
+class InputSupport:
+    u_low: np.ndarray  # (2,)
+    u_high: np.ndarray  # (2,)
+    source: str  # "model" (read from meta.json) or "default" (the SPEC 1.4 band)
+
+    def contains(self, U: np.ndarray) -> np.ndarray:
+        """``U`` (B, 2) -> (B,) bool: each row within the bounds, inclusive."""
+        return ((self.u_low <= U) & (self.u_high >= U)).all(axis=1)
+
+    def as_dict(self) -> dict:
+        return {"u_low": self.u_low.tolist(), "u_high": self.u_high.tolist(),
+                "source": self.source}
+
+
+def default_support() -> InputSupport:
+    u_s = np.array(plant.U_S)
+    return InputSupport(u_s - BAND, u_s + BAND, "default")
+
+
+def read_input_support(meta: dict) -> InputSupport:
+    """The support recorded in a model's metadata, or the SPEC 1.4 band when it has none.
+
+    A malformed entry is a ``ValueError`` naming what is wrong (the model does not load):
+    a wrong range would silently mislabel every estimate.
+    """
+    entry = meta.get("input_support")
+    if entry is None:
+        return default_support()
+    if not isinstance(entry, dict):
+        raise ValueError("meta.json input_support must be an object {u_low, u_high}")
+    bounds = []
+    for name in ("u_low", "u_high"):
+        v = entry.get(name)
+        if not (isinstance(v, list) and len(v) == 2
+                and all(isinstance(x, int | float) and not isinstance(x, bool)
+                        and math.isfinite(x) for x in v)):
+            raise ValueError(f"meta.json input_support.{name} must be 2 finite numbers")
+        bounds.append(np.array(v, dtype=np.float64))
+    low, high = bounds
+    if (low > high).any():
+        raise ValueError("meta.json input_support: u_low must not exceed u_high")
+    return InputSupport(low, high, "model")
