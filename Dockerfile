@@ -35,4 +35,6 @@ ENV EVAP_MODEL=/app/models/meta_filter.pt \
     OMP_NUM_THREADS=1
 EXPOSE 8000 7447
 HEALTHCHECK --interval=30s --timeout=3s CMD python -c "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz')"
-CMD ["uvicorn", "service.app:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log"]
+# --timeout-graceful-shutdown: open /sessions/{id}/events streams (a dashboard) end on stop.
+CMD ["uvicorn", "service.app:app", "--host", "0.0.0.0", "--port", "8000", "--no-access-log", \
+     "--timeout-graceful-shutdown", "3"]

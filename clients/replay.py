@@ -9,6 +9,12 @@ Reads the experiment-set format of SPEC 4 (``.npz``, no pickles), creates a sess
 at ``--rate`` Hz (0: as fast as the service answers) over HTTP or Zenoh, and prints, every
 ``--every`` samples, the RMSE so far of ``x_hat[k|k]`` against the true state ``x`` (and the
 noiseless one). The last line is a JSON summary.
+
+It says the session's dashboard URL first (on stderr: stdout stays the RMSE lines and the
+summary); ``--open`` opens it in a browser and keeps the session after the replay (``--keep``)
+so the page still shows it:
+
+    python -m clients.replay --test-set test.npz --rate 10 --open
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import queue
 import sys
 import time
 import uuid
+import webbrowser
 
 import numpy as np
 
@@ -151,6 +158,10 @@ def via_zenoh(c: EvapClient, connect: list[str], sid: str, data: dict, rate: flo
             raise SystemExit(f"only {received} of {T} estimates came back within {timeout} s")
 
 
+def dashboard_url(url: str, sid: str) -> str:
+    return f"{url.rstrip('/')}/dashboard/sessions/{sid}"
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m clients.replay", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -167,6 +178,10 @@ def main(argv: list[str] | None = None) -> dict:
                     help="give the EKF backends the instance's true parameters")
     ap.add_argument("--every", type=int, default=50, help="print every N samples")
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait on Zenoh")
+    ap.add_argument("--open", action="store_true",
+                    help="open the session's dashboard page in a browser (implies --keep)")
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the session open after the replay (default: delete it)")
     a = ap.parse_args(argv)
 
     data = load_instance(a.test_set, a.instance)
@@ -176,6 +191,10 @@ def main(argv: list[str] | None = None) -> dict:
     with EvapClient(a.url) as c:
         # The session is created over HTTP in both cases, so its backend is what was asked for.
         info = c.create(a.backend, params, sid)
+        page = dashboard_url(a.url, sid)
+        print(f"dashboard: {page}", file=sys.stderr, flush=True)
+        if a.open:
+            webbrowser.open(page)
         t0 = time.perf_counter()
         if a.via == "http":
             via_http(c, sid, data, a.rate, a.every, rmse)
@@ -183,8 +202,9 @@ def main(argv: list[str] | None = None) -> dict:
             via_zenoh(c, [e.strip() for e in a.connect.split(",") if e.strip()], sid, data,
                       a.rate, a.every, rmse, a.timeout)
         elapsed = time.perf_counter() - t0
-        c.delete(sid)
-    summary = {"session_id": sid, "backend": info["backend"], "via": a.via,
+        if not (a.keep or a.open):
+            c.delete(sid)
+    summary = {"session_id": sid, "backend": info["backend"], "via": a.via, "dashboard": page,
                "instance": a.instance, "samples": rmse.n, "seconds": elapsed,
                "rmse": rmse.value()}
     print(json.dumps(summary), flush=True)
