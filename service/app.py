@@ -51,6 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store.estimate_listeners.append(bridge.publish_estimate)
         store.estimate_listeners.append(hub.publish)
         store.close_listeners.append(hub.session_closed)
+        hub.end_on_exit_signals(loop)
         store.start()
         if bridge is not None:
             await bridge.start(store)
@@ -61,7 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             evictor.cancel()
-            hub.end_all("the service shut down")
+            hub.end_all()
             if bridge is not None:
                 await bridge.close()
             await store.close()

@@ -24,6 +24,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import signal
+import threading
 from collections import deque
 from collections.abc import AsyncIterator
 from typing import TYPE_CHECKING
@@ -38,6 +40,7 @@ if TYPE_CHECKING:
     from service.settings import Settings
 
 HEARTBEAT_S = 15.0  # a comment this often keeps proxies from closing an idle stream
+SHUTDOWN = "closed: the service shut down"
 
 
 class TooManyReadersError(EvapError):
@@ -158,10 +161,34 @@ class EventHub:
         for r in self._readers.pop(s.id, ()):
             r.end(s.closed or "closed")
 
-    def end_all(self, why: str) -> None:
+    def end_all(self, why: str = SHUTDOWN) -> None:
         for readers in self._readers.values():
             for r in readers:
                 r.end(why)
+
+    def end_on_exit_signals(self, loop: asyncio.AbstractEventLoop) -> None:
+        """End every stream as soon as SIGINT or SIGTERM arrives, before the server's own
+        handler runs.
+
+        Why: uvicorn waits for open responses to finish before it runs the app's shutdown, and
+        an event stream never finishes; without this, stopping a service with a dashboard open
+        would hang until ``--timeout-graceful-shutdown`` cancels the stream. The server's
+        handler (installed with ``signal.signal`` while it serves) is chained, not replaced,
+        and it restores its predecessors itself on exit. Only from the main thread (where
+        signal handlers live); elsewhere (an app in a test thread) this does nothing.
+        """
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous = signal.getsignal(sig)
+            if not callable(previous):
+                continue
+
+            def handler(signum, frame, previous=previous):
+                loop.call_soon_threadsafe(self.end_all)
+                previous(signum, frame)
+
+            signal.signal(sig, handler)
 
     # --- one response ----------------------------------------------------------------------
     async def stream(self, reader: Reader) -> AsyncIterator[str]:

@@ -231,7 +231,7 @@ def test_session_plots_gain_samples_over_http_and_zenoh(page, server, http):
     assert "89" in facts and f"{last['x_hat'][0]:.2f} ± {1.959964 * last['x_std'][0]:.2f}" in facts
     http.delete(f"/sessions/{sid}")
     page.wait_for_selector("#message:visible")  # the stream ended: the page says why
-    assert page.inner_text("#message") == f'Session "{sid}" ended: it was deleted.'
+    assert page.inner_text("#message") == f'Session "{sid}" ended (deleted).'
 
 
 def test_unknown_or_invalid_session_says_so(page, server):

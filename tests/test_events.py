@@ -11,7 +11,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from conftest import experiments, messages_on, metric, wait_for, zenoh_peer
+from conftest import experiments, messages_on, metric, start_server, wait_for, zenoh_peer
 from sse_client import SSEReader
 
 QUEUE = 1000  # events per reader: one batch of samples (below the default 1024)
@@ -174,3 +174,19 @@ def test_stream_ends_when_the_session_is_deleted(server, http):
     http.post(f"/sessions/{sid}/samples", json={"u": [191.7, 215.9], "y": [49.7]})
     assert again.take(1)[0].data["k"] == 0
     again.close()
+
+
+def test_streams_end_at_once_when_the_service_stops(tmp_path):
+    server = start_server(tmp_path, EVAP_ZENOH="off")
+    try:
+        httpx.post(f"{server.url}/sessions", json={"backend": "ekf", "session_id": "ev-stop"})
+        reader = SSEReader(events_url(server, "ev-stop"))
+        t0 = time.monotonic()
+        assert server.stop() == 0
+        # Not the server's 5 s graceful-shutdown timeout cancelling the stream: it was ended.
+        assert time.monotonic() - t0 < 5.0
+        closed = reader.take(1, kind="closed")[0]
+        assert closed.data == {"session_id": "ev-stop", "reason": "closed: the service shut down"}
+        assert "Traceback" not in server.log()
+    finally:
+        server.stop()

@@ -260,7 +260,7 @@ function sessionView(id) {
     source.addEventListener("dropped", (ev) => { dropped = JSON.parse(ev.data).dropped; });
     source.addEventListener("closed", (ev) => {
       const why = JSON.parse(ev.data).reason;
-      fail(`Session "${id}" ended: it was ${why}.`);
+      fail(`Session "${id}" ended (${why}).`);
     });
     source.addEventListener("error", () => {
       if (!ended) setStatus("stream interrupted, reconnecting…", true);
