@@ -26,7 +26,8 @@ clean:
 # The figures in README.md: test sets (seeds distinct from training's 0 and validation's
 # 1000003), one per input kind (SPEC 1.4), the evaluation of every backend on each, the
 # 2000-sample streams and the latency bench. `make reference` adds the class's Bayes filter
-# (particle filter over the class prior) on the first 20 instances of each kind: slow.
+# (particle filter over the class prior, 20k particles) on the first 10 instances of each
+# kind: slow (about 20 ms a step).
 RUNS ?= runs
 KINDS := prbs operating slow_prbs steps sines
 SET_prbs := --inputs prbs --n 100 --T 500 --seed 1
@@ -51,5 +52,5 @@ reference: $(VENV)/.installed
 	for k in $(KINDS); do \
 		$(PY) -m training.dataset $(SET_$$k) --out $(RUNS)/test_$$k.npz --quiet && \
 		$(PY) -m training.evaluate --test-set $(RUNS)/test_$$k.npz --out $(RUNS)/ref_$$k \
-			--backends class_pf,meta_filter --instances 0:20 --quiet --no-figures || exit 1; \
+			--backends class_pf --instances 0:10 --quiet --no-figures || exit 1; \
 	done

@@ -5,8 +5,8 @@
 Each DIR is a ``training.evaluate`` output; the table of a kind lists every backend's RMSE
 (all samples, k < 200, k >= 200), 95 % coverage and unphysical estimates, and the
 measurement alone as the P2 estimate (``y alone``). Where ``make reference`` wrote
-``ref_<kind>`` beside ``eval_<kind>``, the class particle filter and the meta-filter on the
-same subset of instances follow as rows of their own.
+``ref_<kind>`` beside ``eval_<kind>``, the class particle filter follows, with every
+backend of the evaluation recomputed on the same subset of instances beside it.
 """
 
 from __future__ import annotations
@@ -48,6 +48,12 @@ def kind_table(eval_dir: Path) -> str:
         rm = json.loads((ref / "metrics.json").read_text())
         r0, r1 = rm["instances"]
         lines += _rows(rm, f" (instances {r0}..{r1 - 1})")
+        est = np.load(eval_dir / "estimates.npz")
+        for name in metrics["backends"]:
+            x_hat = est[name][r0 - i0:r1 - i0]
+            rmse = np.sqrt(np.mean((data["x"][r0:r1] - x_hat) ** 2, axis=(0, 1)))
+            lines.append(f"| `{name}` (instances {r0}..{r1 - 1}) | "
+                         f"{_f(rmse[0])} / {_f(rmse[1])} | | | | |")
     return "\n".join(lines) + "\n"
 
 
