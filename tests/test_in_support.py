@@ -1,7 +1,9 @@
 """``in_support`` on a real service with tiny untrained models: every ``meta_filter`` estimate
 says whether its input lay in the model's input support (from the model's ``meta.json``, else
 u_s +/- 20), over REST, the event stream and Zenoh; the samples outside are counted in the
-session's info and in /metrics; EKF estimates carry no such flag."""
+session's info and in /metrics; EKF estimates carry no such flag. The range read from a model
+file with its own ``input_support`` is checked on the service's backend in this process (one
+server fewer to start)."""
 
 from __future__ import annotations
 
@@ -53,11 +55,6 @@ def fallback_server(serve, models):
                  EVAP_DEFAULT_BACKEND="meta_filter")
 
 
-@pytest.fixture(scope="module")
-def custom_server(serve, models):
-    return serve(EVAP_MODEL=str(models["custom"]), EVAP_ZENOH="off")
-
-
 def inside(U: np.ndarray, low, high) -> list[bool]:
     """The expected flags: every channel within [low, high]."""
     return [all(lo <= u <= hi for u, lo, hi in zip(row, low, high, strict=True)) for row in U]
@@ -79,17 +76,38 @@ def test_read_input_support_from_meta_or_the_spec_band():
             read_input_support({"input_support": bad})
 
 
-def test_a_model_with_a_malformed_support_does_not_load(models):
+def meta_backend(model):
+    """The service's meta_filter backend on ``model``, in this process (not loaded yet)."""
     from service.backends import MetaBackend
     from service.metrics import Metrics
     from service.settings import Settings
 
-    backend = MetaBackend(Settings(model=models["broken"], zenoh=False), Metrics())
+    return MetaBackend(Settings(model=model, zenoh=False), Metrics())
+
+
+def test_a_model_with_a_malformed_support_does_not_load(models):
+    backend = meta_backend(models["broken"])
     try:
         with pytest.raises(ValueError, match="input_support.u_low must be 2 finite numbers"):
             backend.load()
     finally:
         backend.shutdown()
+
+
+def test_the_support_is_read_from_the_model_file(models):
+    U = np.array([U_S + 30,  # outside u_s +/- 20, inside this model's support
+                  [140.0, 215.0], [250.0, 260.0], [250.0, 261.0]])
+    expected = inside(U, CUSTOM["u_low"], CUSTOM["u_high"])
+    assert expected == [True, False, True, False]
+    backend = meta_backend(models["custom"])
+    try:
+        backend.load()
+        assert backend.input_support.as_dict() == {**CUSTOM, "source": "model"}
+        streams = [backend.open(None) for _ in U]
+        est = backend.step_many(streams, U, np.full((len(U), 1), 49.7))
+    finally:
+        backend.shutdown()
+    assert [e.in_support for e in est] == expected
 
 
 def test_inside_and_outside_the_default_band_flagged_counted(fallback_server):
@@ -149,18 +167,3 @@ def test_the_flag_on_the_event_stream_and_zenoh(fallback_server):
         reader.close()
     assert [e["in_support"] for e in events] == [True, False, True]
     assert published == events
-
-
-def test_the_support_is_read_from_the_model_file(custom_server):
-    U = np.array([U_S + 30,  # outside u_s +/- 20, inside this model's support
-                  [140.0, 215.0], [250.0, 260.0], [250.0, 261.0]])
-    expected = inside(U, CUSTOM["u_low"], CUSTOM["u_high"])
-    assert expected == [True, False, True, False]
-    with httpx.Client(base_url=custom_server.url, timeout=30.0) as http:
-        sid = http.post("/sessions", json={"backend": "meta_filter"}).json()["session_id"]
-        est = http.post(f"/sessions/{sid}/samples", json={"samples": [
-            {"u": u.tolist(), "y": [49.7]} for u in U]}).json()["estimates"]
-        info = http.get(f"/sessions/{sid}").json()
-    assert [e["in_support"] for e in est] == expected
-    assert info["input_support"] == {**CUSTOM, "source": "model"}
-    assert info["n_outside_support"] == 2
