@@ -29,6 +29,7 @@ clean:
 # (particle filter over the class prior, 20k particles) on the first 10 instances of each
 # kind: slow (about 20 ms a step).
 RUNS ?= runs
+MODEL ?= models/meta_filter.pt
 KINDS := prbs operating slow_prbs steps sines
 SET_prbs := --inputs prbs --n 100 --T 500 --seed 1
 SET_operating := --inputs operating --n 50 --T 1000 --seed 3
@@ -39,14 +40,15 @@ report: $(VENV)/.installed
 	for k in $(KINDS); do \
 		$(PY) -m training.dataset $(SET_$$k) --out $(RUNS)/test_$$k.npz --quiet && \
 		$(PY) -m training.evaluate --test-set $(RUNS)/test_$$k.npz --out $(RUNS)/eval_$$k \
-			--quiet || exit 1; \
+			--model $(MODEL) --quiet || exit 1; \
 	done
 	$(PY) -m training.dataset --n 100 --T 2000 --seed 2 --out $(RUNS)/test_T2000_seed2.npz
-	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000
+	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000 \
+		--model $(MODEL)
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000_full \
-		--backends meta_filter,meta_filter_full_window --instances 0:20
+		--backends meta_filter,meta_filter_full_window --instances 0:20 --model $(MODEL)
 	$(PY) -m training.report_kinds $(addprefix $(RUNS)/eval_,$(KINDS)) > $(RUNS)/kinds.md
-	$(PY) -m service.bench --steps 2000 --json $(RUNS)/bench.json
+	$(PY) -m service.bench --model $(MODEL) --steps 2000 --json $(RUNS)/bench.json
 
 reference: $(VENV)/.installed
 	for k in $(KINDS); do \
