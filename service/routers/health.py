@@ -3,11 +3,35 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, PlainTextResponse
+from pydantic import BaseModel
 
 from service.routers.deps import BackendsDep, MetricsDep, SettingsDep, StoreDep
 
 router = APIRouter(tags=["health"])
+
+
+class ModelStatus(BaseModel):
+    loaded: bool
+    path: str
+    error: str | None
+
+
+class ZenohStatus(BaseModel):
+    enabled: bool
+    up: bool
+    error: str | None
+
+
+class Readiness(BaseModel):
+    ready: bool
+    model: ModelStatus
+    zenoh: ZenohStatus
+    backends: list[str]
+    sessions: int
+
+
+_READINESS = {"model": Readiness}
 
 
 @router.get("/healthz")
@@ -15,7 +39,8 @@ async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", response_model=Readiness,
+            responses={503: {**_READINESS, "description": "not ready: the body says why"}})
 async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
                  store: StoreDep) -> JSONResponse:
     """200 when the model is loaded and Zenoh is up (if enabled), else 503; says why."""
@@ -30,7 +55,7 @@ async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@router.get("/metrics")
+@router.get("/metrics", response_class=PlainTextResponse)
 async def metrics(m: MetricsDep) -> Response:
     """Prometheus text format."""
     return Response(m.render(), media_type=m.content_type)

@@ -10,7 +10,22 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
 
-from service.errors import from_validation
+from service.errors import (
+    BackloggedError,
+    BatchTooLargeError,
+    InternalError,
+    InvalidInputError,
+    InvalidParamsError,
+    MalformedJSONError,
+    ModelNotLoadedError,
+    NonFiniteEstimateError,
+    SessionExistsError,
+    ShuttingDownError,
+    TooManySessionsError,
+    UnknownSessionError,
+    error_responses,
+    from_validation,
+)
 from service.routers.deps import StoreDep
 from service.schemas import (
     EstimateOut,
@@ -26,7 +41,13 @@ from service.sessions import SessionStore, estimate_dict
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
-_ERRORS = {404: {"description": "unknown session"}, 422: {"description": "invalid input"}}
+_CREATE_ERRORS = error_responses(MalformedJSONError, InvalidInputError, InvalidParamsError,
+                                 SessionExistsError, TooManySessionsError, ModelNotLoadedError,
+                                 ShuttingDownError, InternalError)
+_SESSION_ERRORS = error_responses(UnknownSessionError, InvalidInputError)
+_SAMPLE_ERRORS = error_responses(MalformedJSONError, InvalidInputError, NonFiniteEstimateError,
+                                 UnknownSessionError, BatchTooLargeError, BackloggedError,
+                                 ShuttingDownError, InternalError)
 
 
 def _which(v: object) -> str:
@@ -39,8 +60,7 @@ SamplesBody = Annotated[
 ]
 
 
-@router.post("", status_code=201, response_model=SessionOut,
-             responses={409: {"description": "id taken"}, 503: {"description": "full"}})
+@router.post("", status_code=201, response_model=SessionOut, responses=_CREATE_ERRORS)
 async def create_session(store: StoreDep, body: SessionCreate | None = None) -> JSONResponse:
     """Open a session on a backend (``meta_filter``, ``ekf``, ``ekf_augmented``)."""
     body = body or SessionCreate()
@@ -53,13 +73,13 @@ async def list_sessions(store: StoreDep) -> dict:
     return {"sessions": store.ids()}
 
 
-@router.get("/{session_id}", response_model=SessionInfo, responses=_ERRORS)
+@router.get("/{session_id}", response_model=SessionInfo, responses=_SESSION_ERRORS)
 async def get_session(session_id: str, store: StoreDep) -> JSONResponse:
     """Session info and its last estimate ``x_hat[k|k]`` with ``x_std``."""
     return JSONResponse(store.get(session_id).info())
 
 
-@router.delete("/{session_id}", status_code=204, responses=_ERRORS)
+@router.delete("/{session_id}", status_code=204, responses=_SESSION_ERRORS)
 async def delete_session(session_id: str, store: StoreDep) -> Response:
     store.delete(session_id)
     return Response(status_code=204)
@@ -68,12 +88,20 @@ async def delete_session(session_id: str, store: StoreDep) -> Response:
 _SAMPLES = TypeAdapter(SamplesBody)
 
 
+def _samples_schema() -> dict:
+    """The body's JSON schema, inline (the route reads the raw body, so FastAPI does not put
+    ``Sample`` into the document's components for a reference to resolve)."""
+    sample = Sample.model_json_schema()
+    batch = SampleBatch.model_json_schema()
+    batch.pop("$defs")
+    batch["properties"]["samples"]["items"] = sample
+    return {"oneOf": [sample, batch]}
+
+
 @router.post("/{session_id}/samples", response_model=EstimateOut | EstimatesOut,
-             responses={**_ERRORS, 413: {"description": "batch too large"}},
+             responses=_SAMPLE_ERRORS,
              openapi_extra={"requestBody": {"required": True, "content": {
-                 "application/json": {"schema": {"oneOf": [
-                     {"$ref": "#/components/schemas/Sample"},
-                     {"$ref": "#/components/schemas/SampleBatch"}]}}}}})
+                 "application/json": {"schema": _samples_schema()}}}})
 async def post_samples(session_id: str, request: Request) -> JSONResponse:
     """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
     ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied.
