@@ -12,8 +12,11 @@
 The subscriber callback runs on a Zenoh thread: it copies the key and payload into a bounded
 inbox and, once per burst, wakes the event loop with ``loop.call_soon_threadsafe``; it never
 blocks and never calls Zenoh. The loop drains the inbox in arrival order.
-Publications go through a bounded queue to one publisher thread, so neither the event loop
-nor a Zenoh callback ever waits on the network.
+Publications go through :mod:`service.zenoh_publisher`: a bounded queue, one publisher thread,
+a declared publisher per key with blocking congestion control, so neither the event loop nor
+a Zenoh callback ever waits on the network and no estimate is dropped silently: one that
+cannot be queued, like a sample message the inbox has no room for, is counted and reported
+on ``evap/<id>/error``.
 """
 
 from __future__ import annotations
@@ -24,8 +27,6 @@ import contextlib
 import functools
 import json
 import logging
-import queue
-import threading
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,10 +34,17 @@ import pydantic_core
 import zenoh
 from pydantic import ValidationError
 
-from service.errors import EvapError, InvalidInputError, MalformedJSONError, validation_message
+from service.errors import (
+    EvapError,
+    InvalidInputError,
+    MalformedJSONError,
+    UnknownSessionError,
+    validation_message,
+)
 from service.filters.base import Estimate
 from service.schemas import Sample, SampleBatch
 from service.settings import Settings
+from service.zenoh_publisher import Publications
 
 if TYPE_CHECKING:
     from service.metrics import Metrics
@@ -86,8 +94,7 @@ class ZenohBridge:
         self.metrics = metrics
         self.session: zenoh.Session | None = None
         self.error: str | None = "not started"
-        self._queue: queue.Queue = queue.Queue(maxsize=settings.zenoh_queue)
-        self._thread: threading.Thread | None = None
+        self.publications: Publications | None = None
         self._sub = None
         self._store: SessionStore | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -107,9 +114,8 @@ class ZenohBridge:
             self.error = f"cannot open Zenoh session: {exc}"
             log.error("%s", self.error)
             return
-        self._thread = threading.Thread(target=self._publish_loop, name="evap-zenoh-pub",
-                                        daemon=True)
-        self._thread.start()
+        self.publications = Publications(self.session, self.metrics, self.settings.zenoh_queue)
+        self.publications.start()
         self._sub = self.session.declare_subscriber(SAMPLES_KEY, self._on_sample)
         self.error = None
         log.info("Zenoh %s listening on %s, connecting to %s, multicast %s",
@@ -122,8 +128,7 @@ class ZenohBridge:
             return
         if self._sub is not None:
             await asyncio.to_thread(self._sub.undeclare)
-        self._queue.put(None)  # blocking put: the sentinel must get in even when full
-        await asyncio.to_thread(self._thread.join)
+        await asyncio.to_thread(self.publications.close)
         await asyncio.to_thread(self.session.close)
         self.session, self.error = None, "closed"
 
@@ -132,7 +137,8 @@ class ZenohBridge:
         """Copy the message into the inbox; wake the loop only if it is not already due to
         drain it (one wake-up per burst, not per message)."""
         if len(self._inbox) >= self.settings.zenoh_queue:  # bounded, even if the loop stalls
-            self.metrics.zenoh_dropped.labels(reason="inbox_full").inc()
+            key = str(sample.key_expr)  # "evap/<id>/samples"
+            self.publications.lost(key.split("/")[1], "inbox_full")  # counted and reported
             return
         self._inbox.append((str(sample.key_expr), sample.payload.to_bytes()))
         if not self._drain_due:
@@ -174,37 +180,16 @@ class ZenohBridge:
     def _drop(self, sid: str, err: EvapError) -> None:
         self.metrics.zenoh_dropped.labels(reason=err.kind).inc()
         self.metrics.errors.labels(kind=err.kind, transport="zenoh").inc()
-        self._enqueue(f"evap/{sid}/error", {"session_id": sid, "error": err.kind,
-                                            "detail": err.detail})
+        if self.publications is not None:
+            self.publications.error(sid, self._open_session(sid), err.kind, err.detail)
+
+    def _open_session(self, sid: str) -> Session | None:
+        try:
+            return self._store.get(sid)
+        except UnknownSessionError:
+            return None
 
     def publish_estimate(self, s: Session, est: Estimate) -> None:
         """Event loop: queue ``est`` of ``s`` for ``evap/<id>/x_hat``."""
-        self._enqueue(f"evap/{s.id}/x_hat", (s.id, est, s.backend.name))
-
-    def _enqueue(self, key: str, body) -> None:
-        if self.session is None:
-            return
-        try:
-            self._queue.put_nowait((key, body))
-        except queue.Full:  # bounded: a stalled network never grows the service's memory
-            self.metrics.zenoh_dropped.labels(reason="publish_queue_full").inc()
-
-    # --- publisher thread ---------------------------------------------------------------
-    def _publish_loop(self) -> None:
-        published = self.metrics.zenoh_published
-        x_hat, error = published.labels(topic="x_hat"), published.labels(topic="error")
-        while (item := self._queue.get()) is not None:
-            key, body = item
-            try:
-                if isinstance(body, tuple):
-                    sid, est, backend = body
-                    payload = json.dumps({"session_id": sid, "k": est.k,
-                                          "x_hat": est.x_hat.tolist(),
-                                          "x_std": est.x_std.tolist(), "backend": backend})
-                    self.session.put(key, payload)
-                    x_hat.inc()
-                else:
-                    self.session.put(key, json.dumps(body))
-                    error.inc()
-            except Exception:  # one bad publication must not stop the thread
-                log.exception("cannot publish on %s", key)
+        if self.publications is not None and self.session is not None:
+            self.publications.estimate(s, est)
