@@ -9,10 +9,13 @@ loopback, multicast off), then:
   with 64 connections and a Lua script that posts one-sample bodies round robin over the 64
   sessions; reports requests/s, latency p50/p99 (wrk's), non-2xx responses and the samples
   the service counted as applied.
-- Zenoh: creates 64 fresh sessions, a publisher peer on loopback pushes samples round robin
-  for all of them, keeping at most ``--zenoh-window`` samples in flight, and counts the
-  ``evap/<id>/x_hat`` estimates that come back (each checked to be the next k of its
-  session); reports samples/s and put-to-estimate latency p50/p99.
+- Zenoh: creates 64 fresh sessions over REST (with the backend under test), a publisher peer
+  on loopback (blocking congestion control) pushes samples round robin for all of them and
+  counts the ``evap/<id>/x_hat`` estimates that come back (each checked to be the next k of
+  its session) and the ``evap/<id>/error`` messages; reports samples/s, put-to-estimate
+  latency p50/p99 and the estimates lost. Two modes, side by side: *windowed* (at most
+  ``--zenoh-window`` samples in flight, one run) and *burst* (no window: every sample
+  published as fast as the peer can, ``--burst-runs`` runs, each with fresh sessions).
 
 The meta-filter needs a model: ``--model`` (default the shipped ``models/meta_filter.pt``);
 if it is missing, an untrained model of ``--preset`` (the shipped architecture) is exported
@@ -39,10 +42,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from tests.conftest import free_port, start_server, wait_for, zenoh_config  # noqa: E402
+from benchmarks.harness import ROOT, start_service, start_uvicorn, wait_for
+from clients.subscribe import peer_config
 
 N_SESSIONS = 64
 U_S, Y_S = (191.713, 215.888), 49.743
@@ -117,110 +118,142 @@ def bench_http(url: str, backend: str, seconds: float, threads: int) -> dict:
             "seconds": seconds, "command": " ".join(cmd[:-3] + ["-s", "post.lua", url])}
 
 
-def bench_baseline(seconds: float, threads: int) -> dict:
+def bench_baseline(seconds: float, threads: int, log_dir: Path) -> dict:
     """wrk on :mod:`benchmarks.trivial_app` (parse a sample, answer a constant): the ceiling
     uvicorn + FastAPI give on this machine right now."""
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "benchmarks.trivial_app:app",
-                             "--host", "127.0.0.1", "--port", str(port), "--log-level",
-                             "warning", "--no-access-log"], cwd=ROOT,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
-    url = f"http://127.0.0.1:{port}"
-
-    def up() -> bool:
-        try:
-            return httpx.post(url + "/sessions/a/samples", json=sample_bodies(1, 0)[0]).is_success
-        except httpx.TransportError:
-            return False
-
+    server = start_uvicorn("benchmarks.trivial_app:app", log_dir / "trivial.log",
+                           ready="/docs")
     try:
-        wait_for(up, timeout=60.0, what="the baseline app")
         body = json.dumps(sample_bodies(1, 0)[0])
         with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
             f.write(LUA % {"ids": '"a"', "bodies": "'" + body + "'"})
         cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
-               "-s", f.name, url]
+               "-s", f.name, server.url]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         os.unlink(f.name)
     finally:
-        proc.terminate()
-        proc.wait(30)
+        server.stop()
     return {"requests_per_s": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))}
 
 
-def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window: int) -> dict:
+class EstimateCounter:
+    """The peer's side of a Zenoh run: which estimate of which session came back when, in
+    order or not, and the error messages. The subscriber callbacks only queue; one consumer
+    thread does the rest."""
+
+    def __init__(self, ids: list[str], per_session: int):
+        self.index = {sid: i for i, sid in enumerate(ids)}
+        self.got_at = np.full((len(ids), per_session), np.nan)
+        self.next_k = [0] * len(ids)
+        self.received = self.out_of_order = 0
+        self.errors: list[dict] = []
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.total = len(ids) * per_session
+        self.done = threading.Event()
+        threading.Thread(target=self._consume, daemon=True).start()
+
+    def on_message(self, s) -> None:  # Zenoh thread: never blocks
+        self.inbox.put((time.perf_counter(), str(s.key_expr), s.payload.to_bytes()))
+
+    def _consume(self) -> None:
+        while (item := self.inbox.get()) is not None:
+            t, key, payload = item
+            _, sid, topic = key.split("/")
+            i = self.index.get(sid)
+            if i is None:
+                continue
+            msg = json.loads(payload)
+            if topic == "error":
+                self.errors.append(msg)
+                continue
+            k = msg["k"]
+            self.out_of_order += k != self.next_k[i]
+            self.next_k[i] = k + 1
+            self.got_at[i, k] = t
+            self.received += 1
+            if self.received == self.total:
+                self.done.set()
+
+    def stop(self) -> None:
+        self.inbox.put(None)
+
+
+def _subscriber_known(z, url: str, bodies: list[str]) -> None:
+    """Return once the service publishes to this peer: an estimate of a probe session, fed
+    over HTTP, came back (what it publishes before it knows the subscriber goes nowhere)."""
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        probe = http.post("/sessions", json={"backend": "ekf"}).json()["session_id"]
+        seen = threading.Event()
+        sub = z.declare_subscriber(f"evap/{probe}/x_hat", lambda s: seen.set())
+        wait_for(lambda: http.post(f"/sessions/{probe}/samples", json=json.loads(bodies[0]))
+                 and seen.wait(0.2), what="the probe estimate")
+        sub.undeclare()
+        http.delete(f"/sessions/{probe}")
+
+
+def zenoh_run(z, url: str, backend: str, per_session: int, window: int | None,
+              bodies: list[str], timeout_s: float = 120.0) -> dict:
+    """One run: fresh sessions over REST, every sample published, the estimates counted.
+    ``window``: at most that many samples in flight; None: a burst, no waiting at all."""
     import zenoh
 
     with httpx.Client(base_url=url, timeout=30.0) as http:
         ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
                for _ in range(N_SESSIONS)]
-    index = {sid: i for i, sid in enumerate(ids)}
+    counter = EstimateCounter(ids, per_session)
+    subs = [z.declare_subscriber(f"evap/*/{topic}", counter.on_message)
+            for topic in ("x_hat", "error")]
+    pubs = [z.declare_publisher(f"evap/{sid}/samples",
+                                congestion_control=zenoh.CongestionControl.BLOCK) for sid in ids]
+    wait_for(lambda: all(p.matching_status.matching for p in pubs), what="matching")
     sent_at = np.zeros((N_SESSIONS, per_session))
-    got_at = np.full((N_SESSIONS, per_session), np.nan)
-    next_k = [0] * N_SESSIONS
-    done = threading.Event()
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    lock = threading.Lock()
-    received = [0, 0]  # estimates, out-of-order
-
-    def on_x_hat(s) -> None:  # never blocks: a dict lookup, an array write
-        t = time.perf_counter()
-        sid = str(s.key_expr).split("/")[1]
-        i = index.get(sid)
-        if i is None:
-            return
-        inbox.put((i, t, s.payload.to_bytes()))
-
-    def consume() -> None:
-        while received[0] < N_SESSIONS * per_session:
-            i, t, payload = inbox.get()
-            k = json.loads(payload)["k"]
-            with lock:
-                if k != next_k[i]:
-                    received[1] += 1
-                next_k[i] = k + 1
-                got_at[i, k] = t
-                received[0] += 1
-        done.set()
-
-    bodies = [json.dumps(b) for b in sample_bodies(512, seed=2)]
-    with zenoh.open(zenoh_config([endpoint])) as z:
-        sub = z.declare_subscriber("evap/*/x_hat", on_x_hat)
-        pubs = [z.declare_publisher(f"evap/{sid}/samples") for sid in ids]
-        wait_for(lambda: all(p.matching_status.matching for p in pubs), what="matching")
-        # The service must know our subscriber before we count: probe with an extra session.
-        with httpx.Client(base_url=url, timeout=30.0) as http:
-            probe = http.post("/sessions", json={"backend": "ekf"}).json()["session_id"]
-            seen = threading.Event()
-            psub = z.declare_subscriber(f"evap/{probe}/x_hat", lambda s: seen.set())
-            wait_for(lambda: http.post(f"/sessions/{probe}/samples", json=json.loads(
-                bodies[0])) and seen.wait(0.2), what="the probe estimate")
-            psub.undeclare()
-            http.delete(f"/sessions/{probe}")
-        consumer = threading.Thread(target=consume, daemon=True)
-        consumer.start()
-        t0 = time.perf_counter()
-        n = 0
-        for k in range(per_session):
-            for i, pub in enumerate(pubs):
-                while n - received[0] >= window:  # flow control: at most `window` in flight
-                    time.sleep(0.0002)
-                sent_at[i, k] = time.perf_counter()
-                pub.put(bodies[n % len(bodies)])
-                n += 1
-        ok = done.wait(timeout=120.0)
-        t1 = np.nanmax(got_at)
-        sub.undeclare()
-    lat = (got_at - sent_at)[np.isfinite(got_at)] * 1e3
-    total = N_SESSIONS * per_session
+    t0 = time.perf_counter()
+    n = 0
+    for k in range(per_session):
+        for i, pub in enumerate(pubs):
+            while window is not None and n - counter.received >= window:
+                time.sleep(0.0002)
+            sent_at[i, k] = time.perf_counter()
+            pub.put(bodies[n % len(bodies)])
+            n += 1
+    complete = counter.done.wait(timeout=timeout_s)
+    if not complete:
+        time.sleep(2.0)  # a straggler is late, not lost: give the errors time to arrive too
+    for x in subs + pubs:
+        x.undeclare()
+    counter.stop()
     with httpx.Client(base_url=url, timeout=30.0) as http:
         for sid in ids:
             http.delete(f"/sessions/{sid}")
-    return {"samples_per_s": float(np.isfinite(got_at).sum() / (t1 - t0)),
+    got = np.isfinite(counter.got_at)
+    lat = (counter.got_at - sent_at)[got] * 1e3
+    return {"samples_per_s": float(got.sum() / (np.nanmax(counter.got_at) - t0)),
             "p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-            "sent": total, "received": int(np.isfinite(got_at).sum()),
-            "out_of_order": received[1], "complete": bool(ok), "sessions": N_SESSIONS,
-            "samples_per_session": per_session, "window": window}
+            "sent": n, "received": int(got.sum()), "lost": int(n - got.sum()),
+            "out_of_order": counter.out_of_order, "error_messages": len(counter.errors),
+            "complete": bool(complete)}
+
+
+def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window: int,
+                burst_runs: int) -> dict:
+    import zenoh
+
+    bodies = [json.dumps(b) for b in sample_bodies(512, seed=2)]
+    with zenoh.open(peer_config([endpoint])) as z:
+        _subscriber_known(z, url, bodies)
+        windowed = zenoh_run(z, url, backend, per_session, window, bodies)
+        bursts = [zenoh_run(z, url, backend, per_session, None, bodies)
+                  for _ in range(burst_runs)]
+    rates = [r["samples_per_s"] for r in bursts]
+    common = {"sessions": N_SESSIONS, "samples_per_session": per_session}
+    return {"windowed": {**windowed, **common, "window": window},
+            "burst": {**common, "runs": len(bursts), "lost_per_run": [r["lost"] for r in bursts],
+                      "out_of_order_per_run": [r["out_of_order"] for r in bursts],
+                      "samples_per_s_min": min(rates, default=None),
+                      "samples_per_s_median": float(np.median(rates)) if rates else None,
+                      "all_complete_in_order": all(r["lost"] == 0 and r["out_of_order"] == 0
+                                                   for r in bursts),
+                      "each_run": bursts}}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -232,7 +265,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seconds", type=float, default=15.0, help="wrk duration per backend")
     ap.add_argument("--wrk-threads", type=int, default=2)
     ap.add_argument("--zenoh-samples", type=int, default=200, help="per session")
-    ap.add_argument("--zenoh-window", type=int, default=1024, help="samples in flight at most")
+    ap.add_argument("--zenoh-window", type=int, default=1024,
+                    help="samples in flight at most (the windowed run)")
+    ap.add_argument("--burst-runs", type=int, default=10, help="Zenoh bursts (no window)")
+    ap.add_argument("--no-http", action="store_true", help="skip the HTTP legs (wrk)")
     ap.add_argument("--microbatch-ms", default="2")
     ap.add_argument("--threads", default="1", help="EVAP_THREADS (torch) of the service")
     ap.add_argument("--json", default=None, help="write the results here too")
@@ -252,20 +288,23 @@ def main(argv: list[str] | None = None) -> dict:
            "model": {"path": str(model), "note": model_note},
            "settings": {"EVAP_MICROBATCH_MS": a.microbatch_ms, "EVAP_THREADS": a.threads},
            "backends": {}}
-    print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...", file=sys.stderr)
-    out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads)
+    if not a.no_http:
+        print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...",
+              file=sys.stderr)
+        out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads, tmp)
     for backend in backends:
-        server = start_server(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
-                              EVAP_ZENOH="on", EVAP_ZENOH_LISTEN=f"tcp/127.0.0.1:{free_port()}",
-                              EVAP_MICROBATCH_MS=a.microbatch_ms, EVAP_THREADS=a.threads,
-                              EVAP_MAX_SESSIONS="512")
+        server = start_service(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
+                               EVAP_ZENOH="on", EVAP_MICROBATCH_MS=a.microbatch_ms,
+                               EVAP_THREADS=a.threads, EVAP_MAX_SESSIONS="512")
+        res = {}
         try:
-            print(f"{backend}: HTTP with wrk for {a.seconds:g} s ...", file=sys.stderr)
-            res = {"http": bench_http(server.url, backend, a.seconds, a.wrk_threads)}
-            print(f"{backend}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples ...",
-                  file=sys.stderr)
+            if not a.no_http:
+                print(f"{backend}: HTTP with wrk for {a.seconds:g} s ...", file=sys.stderr)
+                res["http"] = bench_http(server.url, backend, a.seconds, a.wrk_threads)
+            print(f"{backend}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed and "
+                  f"{a.burst_runs} bursts ...", file=sys.stderr)
             res["zenoh"] = bench_zenoh(server.url, server.zenoh_endpoint, backend,
-                                       a.zenoh_samples, a.zenoh_window)
+                                       a.zenoh_samples, a.zenoh_window, a.burst_runs)
         finally:
             server.stop()
         out["backends"][backend] = res

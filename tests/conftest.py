@@ -7,7 +7,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,27 +19,10 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.harness import free_port, wait_for  # noqa: F401 (tests import them from here)
+
 ROOT = Path(__file__).resolve().parent.parent
 MISSING_MODEL = "/nonexistent/meta_filter.pt"  # EKF-only servers start fast without a model
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond: Callable[[], object], timeout: float = 30.0, what: str = "condition"):
-    """Poll ``cond`` until it returns something truthy; fail after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 @dataclass

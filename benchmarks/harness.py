@@ -1,0 +1,89 @@
+"""What the benchmarks need to run the service locally: free loopback ports, a uvicorn
+subprocess that is up when returned, and stopped gracefully (its lifespan shutdown runs)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], object], timeout: float = 30.0, what: str = "condition"):
+    """Poll ``cond`` until it returns something truthy; fail after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not (v := cond()):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+    return v
+
+
+@dataclass
+class Uvicorn:
+    url: str
+    proc: subprocess.Popen
+    zenoh_endpoint: str | None = None
+
+    def stop(self, timeout: float = 30.0) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # graceful: the app's shutdown runs
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def start_uvicorn(app: str, log: Path, ready: str = "/healthz", **env: str) -> Uvicorn:
+    """``uvicorn app`` on a free loopback port with ``env`` added to the environment; returns
+    once GET ``ready`` answers (its log goes to ``log``)."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
+         "--log-level", "warning", "--no-access-log", "--timeout-graceful-shutdown", "5"],
+        cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **env},
+        stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    server = Uvicorn(f"http://127.0.0.1:{port}", proc)
+
+    def up() -> bool:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{app} exited ({proc.returncode}):\n{log.read_text()[-4000:]}")
+        try:
+            return httpx.get(server.url + ready, timeout=1.0).status_code < 500
+        except httpx.TransportError:
+            return False
+
+    try:
+        wait_for(up, timeout=90.0, what=f"{app} on {server.url}")
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+def start_service(log_dir: Path, **env: str) -> Uvicorn:
+    """``service.app:app`` with ``EVAP_*`` ``env``; Zenoh (unless ``EVAP_ZENOH=off``) listens
+    on a free loopback port of its own."""
+    endpoint = None
+    if env.get("EVAP_ZENOH", "on") != "off":
+        endpoint = env.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")
+    server = start_uvicorn("service.app:app", log_dir / f"service-{free_port()}.log", **env)
+    server.zenoh_endpoint = endpoint
+    return server
