@@ -12,6 +12,9 @@ batched model evaluation. Before a round the batcher waits until the oldest queu
 
 A sample whose step fails (non-finite estimate) leaves its filter unchanged and fails its job;
 the job's later samples are not applied, other jobs go on.
+
+This module owns the job type; it knows a session only as the :class:`Queued` protocol (what a
+round reads and writes of it), so :mod:`service.sessions` imports it and not the other way.
 """
 
 from __future__ import annotations
@@ -20,10 +23,10 @@ import asyncio
 import itertools
 import logging
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -39,9 +42,23 @@ from service.filters.base import Estimate
 if TYPE_CHECKING:
     from service.backends import Backend
     from service.metrics import Metrics
-    from service.sessions import Session
 
 log = logging.getLogger("evap.batching")
+
+
+class Queued(Protocol):
+    """A session as the batcher sees it (:class:`service.sessions.Session` is one): its FIFO
+    of jobs, its filter (None until open), whether a round holds it, why it was closed."""
+
+    filter: Any
+    queue: deque[Job]
+    busy: bool
+    closed: str | None
+    k: int
+
+    def commit(self, est: Estimate, u: np.ndarray, y: np.ndarray) -> None: ...
+
+    def closed_error(self) -> EvapError: ...
 
 
 @dataclass(eq=False)
@@ -49,7 +66,7 @@ class Job:
     """The samples of one request, ``U`` (n, 2) and ``Y`` (n, 1); ``future`` resolves to the
     n estimates, or to the :class:`EvapError` of the first sample that failed."""
 
-    session: Session
+    session: Queued
     U: np.ndarray
     Y: np.ndarray
     transport: str
@@ -67,7 +84,7 @@ class Job:
             self.future.set_exception(exc)
 
 
-Lane = tuple["Session", Any, list[tuple[Job, int]]]  # (session, its filter, samples taken)
+Lane = tuple[Queued, Any, list[tuple[Job, int]]]  # (session, its filter, samples taken)
 
 
 def _run_round(backend: Backend, lanes: list[Lane]) -> list:
@@ -119,11 +136,11 @@ class MicroBatcher:
     """Rounds of batched steps for the sessions of one backend (see the module docstring)."""
 
     def __init__(self, backend: Backend, metrics: Metrics,
-                 on_estimate: Callable[[Session, Estimate], None] | None = None):
+                 on_estimate: Callable[[Queued, Estimate], None] | None = None):
         self.backend = backend
         self.metrics = metrics
         self.on_estimate = on_estimate
-        self._ready: dict[Session, float] = {}  # insertion-ordered: session -> oldest arrival
+        self._ready: dict[Queued, float] = {}  # insertion-ordered: session -> oldest arrival
         self._wake = asyncio.Event()
         self._task: asyncio.Task | None = None
         self._inflight: list = []  # the lanes of the round in the worker thread now
@@ -139,7 +156,7 @@ class MicroBatcher:
             for job, _ in samples:
                 job.fail(ShuttingDownError("the service shut down"))
 
-    def notify(self, session: Session) -> None:
+    def notify(self, session: Queued) -> None:
         """``session`` may have queued samples: schedule it (no-op until its filter is open)."""
         if session.filter is None or session.closed or session.busy or not session.queue:
             return
@@ -147,7 +164,7 @@ class MicroBatcher:
             self._ready[session] = session.queue[0].arrived
             self._wake.set()
 
-    def step_now(self, session: Session) -> None:
+    def step_now(self, session: Queued) -> None:
         """Inline backends: step ``session``'s queued samples right now, on the event loop
         (no wake-up of the batcher task), if nothing of it is queued or in a round before."""
         if not self.backend.inline or session.busy or session in self._ready:
@@ -157,7 +174,7 @@ class MicroBatcher:
         if lanes:
             self._apply(lanes, _run_round(self.backend, lanes))
 
-    def discard(self, session: Session) -> None:
+    def discard(self, session: Queued) -> None:
         self._ready.pop(session, None)
 
     async def _run(self) -> None:
@@ -192,7 +209,7 @@ class MicroBatcher:
             del self._ready[session]
         return self._take_from(sessions)
 
-    def _take_from(self, sessions: list[Session]) -> list[Lane]:
+    def _take_from(self, sessions: list[Queued]) -> list[Lane]:
         lanes = []
         for session in sessions:
             samples: list[tuple[Job, int]] = []
