@@ -153,3 +153,16 @@ def test_wsd_sitting_keeps_the_constant_rate_checkpoint_and_exports_the_decayed_
                         str(ck["iter"] + 3), "--no-progress"])
     assert again.schedule == "wsd" and again.iters == 100_000 and again.stop_at == ck["iter"] + 3
     assert train(again)["iters"] == ck["iter"] + 3
+
+
+def test_reexport_keeps_the_weights_config_and_summary(tmp_path):
+    from training.export import export_untrained, reexport
+
+    src = export_untrained(tmp_path / "a.pt", anchor=8)
+    reexport(src, tmp_path / "b.pt")
+    a, b = read_meta(src), read_meta(tmp_path / "b.pt")
+    assert a["config"] == b["config"] and a["training"] == b["training"]
+    w = np.random.default_rng(3).normal([191.7, 215.9, 47.5], [20, 20, 15], size=(2, 40, 3))
+    for x, y in zip(MetaFilterEngine(src).forward(w), MetaFilterEngine(tmp_path / "b.pt")
+                    .forward(w), strict=True):
+        np.testing.assert_array_equal(x, y)

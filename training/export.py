@@ -162,6 +162,20 @@ def export_checkpoint(ckpt: str | os.PathLike, path: str | os.PathLike) -> dict:
     return summary
 
 
+def reexport(src: str | os.PathLike, path: str | os.PathLike) -> dict:
+    """Export an exported model's weights again with today's code (its config, normalisation
+    and training summary kept): after a change to the streaming methods, a shipped model
+    whose run has no checkpoint of those exact weights (a decayed branch) gets the new code."""
+    extra = {"meta.json": ""}
+    scripted = torch.jit.load(str(src), map_location="cpu", _extra_files=extra)
+    meta = json.loads(extra["meta.json"])
+    cfg = ModelConfig(**meta["config"])
+    model = MetaFilter(cfg)
+    model.load_state_dict(scripted.state_dict())
+    export(model, cfg, path, meta["training"])
+    return meta["training"]
+
+
 def read_meta(path: str | os.PathLike) -> dict:
     """The metadata of an exported model, read with ``torch.jit.load`` alone."""
     extra = {"meta.json": ""}
@@ -175,11 +189,17 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(
         prog="python -m training.export",
         description="Export a training checkpoint (python -m training.train --out DIR writes "
-                    "DIR/ckpt.pt) as a TorchScript model with its metadata inside.")
-    ap.add_argument("--checkpoint", required=True, help="path to ckpt.pt")
+                    "DIR/ckpt.pt) as a TorchScript model with its metadata inside, or "
+                    "(--model) an exported model's weights again with today's code.")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="path to ckpt.pt")
+    src.add_argument("--model", help="an exported model (.pt) to export again")
     ap.add_argument("--out", required=True, help="the .pt file to write")
     args = ap.parse_args(argv)
-    summary = export_checkpoint(args.checkpoint, args.out)
+    if args.checkpoint:
+        summary = export_checkpoint(args.checkpoint, args.out)
+    else:
+        summary = reexport(args.model, args.out)
     print(json.dumps({"out": args.out, "iters": summary["iters"],
                       "final_val": summary["final_val"]}))
 
