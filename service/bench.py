@@ -7,6 +7,17 @@ recomputed at every sample), the service's streaming path (``meta_filter``: KV c
 rebuilt whenever it fills, see ``service.filters.meta``), and the EKFs (oracle, augmented,
 nominal). Each step call is timed alone with ``perf_counter_ns``; torch runs on one thread.
 
+Then the batched streaming step (``batched_step``): B = 1, 16, 64 and 256 long streams
+(restored past n_ctx at different points of their window cycle, so their windows differ in
+length and rebuilds fall on different ticks) advanced together by ``step_many``; the cost per
+session-step is the total time over B x ticks, rebuilds included (one window re-encoded per
+stream every ``n_ctx - anchor - keep + 1`` samples), and, apart, the same for streams whose
+windows (of different lengths too) have room for every tick (``..._no_rebuild``). Beside it,
+the attention floor (``attention_floor_us``): ``scaled_dot_product_attention`` alone for one
+query per stream over a contiguous cache as long as the streams' mean window, every layer.
+``--compare-model`` times the batched step of another model file in the same run (e.g. one
+exported before the strided cache layout), for a ratio measured under the same conditions.
+
 The experiment is ``--instance`` of ``--test-set`` (SPEC 4 file; it must have at least
 ``--steps`` samples), or, without a set, one simulated instance of the nominal plant.
 """
@@ -21,10 +32,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from service import plant
 from service.filters.ekf import EKF, AugmentedEKF
 from service.filters.meta import DEFAULT_MODEL, FullWindowMetaFilter, MetaFilter, load_meta_filter
+
+BATCH_SIZES = (1, 16, 64, 256)
 
 
 def nominal_experiment(T: int, seed: int) -> dict:
@@ -62,6 +76,75 @@ def time_steps(f, u: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def batched_cost(engine, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dict:
+    """Cost of ``step_many`` per session-step for each batch size B (see the docstring)."""
+    tokens = np.concatenate([u, y], axis=1)
+    period = engine.n_ctx - engine.anchor - engine.keep + 1  # samples between two rebuilds
+    out = {}
+    for B in sizes:
+        ticks = max(50, 1000 // B)
+        # Streams at every phase of the window cycle: rebuilds fall on different ticks.
+        mixed = engine.n_ctx + 1 + (np.arange(B) * 53) % period
+        # Streams whose windows (of different lengths) stay short of full for all the ticks.
+        room = engine.n_ctx + 1 + (np.arange(B) * 53) % max(1, period - ticks - 1)
+        calls, mean_window = _timed_ticks(engine, tokens, mixed, ticks)
+        steady, _ = _timed_ticks(engine, tokens, room, ticks)
+        out[str(B)] = {"us_per_session_step": float(calls.sum() / (B * ticks)),
+                       "us_per_session_step_no_rebuild": float(steady.sum() / (B * ticks)),
+                       "call_us_p50": float(np.percentile(calls, 50)),
+                       "call_us_p99": float(np.percentile(calls, 99)), "ticks": ticks,
+                       "mean_window": mean_window,
+                       "attention_floor_us": attention_floor(engine, B, round(mean_window))}
+    return out
+
+
+def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
+    """Restore one stream per length (each from its own offset of ``tokens``), then time
+    ``ticks`` calls of ``step_many`` on all of them: the calls' us, the mean window."""
+    offsets = np.arange(len(lengths)) % 97
+    if int((offsets + lengths).max()) + ticks > len(tokens):
+        raise SystemExit(f"the batched bench needs {int((offsets + lengths).max()) + ticks} "
+                         "samples: raise --steps")
+    streams = [engine.open() for _ in lengths]
+    for i, s in enumerate(streams):
+        engine.restore([s], tokens[None, offsets[i]:offsets[i] + lengths[i]])
+    start = offsets + lengths
+    mean_window = float(np.mean([s.pos for s in streams]))
+    calls = np.empty(ticks)
+    for t in range(ticks):
+        w = tokens[start + t]
+        t0 = time.perf_counter_ns()
+        engine.step_many(streams, w[:, :2], w[:, 2:])
+        calls[t] = (time.perf_counter_ns() - t0) * 1e-3
+    for s in streams:
+        engine.close(s)
+    return calls, mean_window
+
+
+def batched_report(engine, model: str, exp: dict) -> dict:
+    layout = "strided" if engine.strided_cache else "gathered (exported before the strided one)"
+    return {"model": model, "cache_layout": layout,
+            "sizes": batched_cost(engine, exp["u"], exp["y"])}
+
+
+def attention_floor(engine, B: int, n_keys: int, reps: int = 20) -> float:
+    """us per session-step of SDPA alone, one query per stream, every layer, over a
+    contiguous fp32 cache of ``n_keys`` positions."""
+    cfg = engine.meta["config"]
+    H, dh = cfg["n_head"], cfg["d_model"] // cfg["n_head"]
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(B, H, 1, dh, generator=g)
+    kv = torch.randn(cfg["n_layer"], 2, B, H, n_keys, dh, generator=g)
+    with torch.inference_mode():
+        for layer in range(cfg["n_layer"]):  # warm-up
+            F.scaled_dot_product_attention(q, kv[layer, 0], kv[layer, 1])
+        t0 = time.perf_counter_ns()
+        for _ in range(reps):
+            for layer in range(cfg["n_layer"]):
+                F.scaled_dot_product_attention(q, kv[layer, 0], kv[layer, 1])
+    return (time.perf_counter_ns() - t0) * 1e-3 / (reps * B)
+
+
 def summary(ms: np.ndarray) -> dict:
     return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
             "mean": float(ms.mean()), "n": int(len(ms))}
@@ -78,11 +161,12 @@ def main() -> None:
     ap.add_argument("--json", help="write the results here as well as to stdout")
     ap.add_argument("--no-full-window", action="store_true",
                     help="skip the (slow) full-window recompute")
+    ap.add_argument("--compare-model", help="time this model's batched step too, same run")
     args = ap.parse_args()
     torch.set_num_threads(1)
     exp = (load_experiment(args.test_set, args.instance, args.steps) if args.test_set
            else nominal_experiment(args.steps, args.seed))
-    engine = load_meta_filter(Path(args.model), max_streams=4)
+    engine = load_meta_filter(Path(args.model), max_streams=max(BATCH_SIZES) + 1)
     backends = {"meta_filter": MetaFilter(engine)}
     if not args.no_full_window:
         backends["meta_filter_full_window"] = FullWindowMetaFilter(engine)
@@ -100,6 +184,10 @@ def main() -> None:
     if "meta_filter_full_window" in results:
         out["streaming_speedup_mean"] = (results["meta_filter_full_window"]["mean"]
                                          / results["meta_filter"]["mean"])
+    out["batched_step"] = batched_report(engine, args.model, exp)
+    if args.compare_model:
+        other = load_meta_filter(Path(args.compare_model), max_streams=max(BATCH_SIZES))
+        out["batched_step_compared"] = batched_report(other, args.compare_model, exp)
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,12 +18,24 @@ from service.filters.meta import (
 from training.export import export_untrained
 from training.simulate import sample_instances
 
+# A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
+# key|value, head, d_head), gathered at every step): such files must keep working.
+CACHE_V1 = Path(__file__).parent / "data" / "tiny_cache_v1.pt"
 
-@pytest.fixture(scope="module", params=[16, 0], ids=["anchor16", "anchor0"])
+
+@pytest.fixture(scope="module", params=[16, 0, "v1"], ids=["anchor16", "anchor0", "cache_v1"])
 def model_path(tmp_path_factory, request):
-    """Tiny models with a kept prefix of 16 samples (the preset) and without one."""
+    """Tiny models with a kept prefix of 16 samples (the preset) and without one, and an
+    older export (kept prefix of 16) with the previous cache layout."""
+    if request.param == "v1":
+        return CACHE_V1
     return export_untrained(tmp_path_factory.mktemp("m") / "tiny.pt", preset="tiny", seed=3,
                             anchor=request.param)
+
+
+def test_cache_layouts_old_and_new(model_path):
+    engine = MetaFilterEngine(model_path)
+    assert engine.strided_cache == (model_path != CACHE_V1)
 
 
 @pytest.fixture(scope="module")
@@ -148,4 +161,59 @@ def test_capacity_is_bounded_and_slots_are_reused(model_path):
     engine.close(s[1])
     again = engine.open()
     assert again.slot == s[1].slot and engine.n_open == 3
-    assert engine.cache.shape[1] == 3  # memory bounded by max_streams
+    assert engine.n_slots == 3  # memory bounded by max_streams
+
+
+@pytest.mark.parametrize("n", [5, 64, 65, 100, 219])
+def test_restore_leaves_a_stream_where_streaming_would(model_path, streams, n):
+    """Past n_ctx = 64 (n = 65: just rebuilt; 100, 219: later phases of the cycle)."""
+    engine = MetaFilterEngine(model_path)
+    w = streams[3]
+    streamed = engine.open()
+    for k in range(n):
+        last = engine.step_many([streamed], w[k:k + 1, :2], w[k:k + 1, 2:])[0]
+    restored = engine.open()
+    first = engine.restore([restored], w[None, :n])[0]
+    assert first.k == last.k == n - 1
+    np.testing.assert_allclose(first.x_hat, last.x_hat, atol=1e-5, rtol=0)
+    assert (restored.n_seen, restored.pos, restored.gapped) == (
+        streamed.n_seen, streamed.pos, streamed.gapped)
+    for k in range(n, n + 80):  # on through the next rebuild: the two stay equal
+        a, b = engine.step_many([streamed, restored], w[[k, k], :2], w[[k, k], 2:])
+        assert a.k == b.k == k
+        np.testing.assert_allclose(b.x_hat, a.x_hat, atol=1e-5, rtol=0)
+
+
+def test_streams_in_scattered_slots_equal_each_alone(model_path, streams):
+    """Rows in any order, slots with holes between them: the same estimates."""
+    engine = MetaFilterEngine(model_path)
+    opened = [engine.open() for _ in range(9)]
+    for s in opened[1::2]:
+        engine.close(s)
+    ss = opened[::2][::-1]  # slots 8, 6, 4, 2, 0: reversed, none adjacent
+    alone = []
+    for w in streams:
+        f = MetaFilter(engine)
+        alone.append(np.array([f.step(x[:2], x[2:]).x_hat for x in w[:120]]))
+        f.close()
+    got = np.array([[r.x_hat for r in engine.step_many(ss[:4], streams[:, k, :2],
+                                                        streams[:, k, 2:])]
+                    for k in range(120)])  # (k, stream, 2)
+    np.testing.assert_allclose(got.transpose(1, 0, 2), np.array(alone), atol=1e-5, rtol=0)
+
+
+def test_model_step_takes_rows_in_any_order(model_path, streams):
+    """The exported step itself (not only the engine, which sorts) is exact for any order."""
+    engine = MetaFilterEngine(model_path)
+    ss = [engine.open() for _ in range(4)]
+    for i, s in enumerate(ss):  # different lengths: masks in play
+        engine.restore([s], streams[i:i + 1, :20 + 7 * i])
+    w = torch.from_numpy(np.stack([streams[i, 20 + 7 * i] for i in range(4)])).float()
+    slots = torch.tensor([s.slot for s in ss])
+    pos = torch.tensor([s.pos for s in ss])
+    order = torch.tensor([2, 0, 3, 1])
+    with torch.inference_mode():
+        cache = engine.cache.clone()
+        sorted_mean, _ = engine.model.step(w, cache, slots, pos)
+        shuffled_mean, _ = engine.model.step(w[order], engine.cache, slots[order], pos[order])
+    torch.testing.assert_close(shuffled_mean, sorted_mean[order], atol=1e-6, rtol=0)

@@ -104,35 +104,38 @@ class CausalSelfAttention(nn.Module):
         return self.proj(y.transpose(1, 2).reshape(B, T, C)), k, v
 
     def step(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
-             pos: torch.Tensor, n_keys: int) -> torch.Tensor:
+             pos: torch.Tensor, rows: torch.Tensor, runs: list[tuple[int, int, int, int]],
+             masks: list[torch.Tensor | None]) -> torch.Tensor:
         """One new token per stream.
 
-        x (B, d); cache (S, n_ctx, 2, H, dh): this layer's keys and values of every stream,
-        written in place at ``[slots, pos]``; slots, pos (B,) long; the first n_keys =
-        max(pos) + 1 positions are read. (Per-call cost is dominated by the number of
-        operations, so keys and values travel together and a lone stream reads its cache as
-        a view, without a mask.)
+        x (B, d); cache (2, S, H, n_ctx, dh): this layer's keys and values of every stream;
+        the new ones are written in place at ``[:, slots, :, pos]``, that is at ``rows``
+        (B * 2 * H,) of the cache seen as (2 * S * H * n_ctx, dh). slots, pos (B,) long.
+        ``runs`` (see ``MetaFilter._runs``): rows ``r0:r1`` hold the streams of slots
+        ``s0:s0 + r1 - r0`` and read their first n_keys positions; ``masks`` the additive key
+        mask of each run (None: every row reads all n_keys). A run's keys and values are a
+        strided view of the cache, never a copy: a step reads each stream's cache once, where
+        it lies.
         """
         B, C = x.shape
         qkv = self.qkv(x)  # (B, 3C)
         q = qkv[:, :C].view(B, self.n_head, 1, self.d_head)  # (B, H, 1, dh)
         kv_new = qkv[:, C:].view(B, 2, self.n_head, self.d_head)
-        if B == 1:
-            s = int(slots[0].item())
-            cache[s, n_keys - 1] = kv_new[0]
-            kv = cache[s, :n_keys].unsqueeze(0)  # (1, n_keys, 2, H, dh), a view
-            mask: torch.Tensor | None = None
+        if B == 1:  # a lone stream: write through a view, no index kernel
+            cache[:, runs[0][2], :, runs[0][3] - 1] = kv_new[0]
+        else:  # one contiguous index_copy_ (an index_put_ on a permuted view is far slower)
+            cache.view(-1, self.d_head).index_copy_(0, rows, kv_new.reshape(-1, self.d_head))
+        if len(runs) == 1:  # the common case: the rows are one run of consecutive slots
+            s0, n_keys = runs[0][2], runs[0][3]
+            kv = cache[:, s0:s0 + B, :, :n_keys]  # (2, B, H, n_keys, dh), a view
+            y = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=masks[0])
         else:
-            cache[slots, pos] = kv_new
-            kv = cache[slots, :n_keys]  # (B, n_keys, 2, H, dh)
-            mask = (torch.arange(n_keys, device=x.device)[None, :] <= pos[:, None])[:, None, None]
-        keys = kv[:, :, 0].permute(0, 2, 3, 1)  # (B, H, dh, n_keys)
-        values = kv[:, :, 1].transpose(1, 2)  # (B, H, n_keys, dh)
-        # Attention for one query written out: cheaper than SDPA's dispatch at this size.
-        att = torch.matmul(q, keys) * self.scale  # (B, H, 1, n_keys)
-        if mask is not None:
-            att = att.masked_fill(mask.logical_not(), float("-inf"))
-        y = torch.matmul(torch.softmax(att, dim=-1), values)  # (B, H, 1, dh)
+            ys: list[torch.Tensor] = []
+            for i, (r0, r1, s0, n_keys) in enumerate(runs):
+                kv = cache[:, s0:s0 + r1 - r0, :, :n_keys]
+                ys.append(F.scaled_dot_product_attention(q[r0:r1], kv[0], kv[1],
+                                                         attn_mask=masks[i]))
+            y = torch.cat(ys, dim=0)  # (B, H, 1, dh)
         return self.proj(y.reshape(B, C))
 
 
@@ -164,8 +167,9 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x)), k, v
 
     def step(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
-             pos: torch.Tensor, n_keys: int) -> torch.Tensor:
-        x = x + self.attn.step(self.ln_1(x), cache, slots, pos, n_keys)
+             pos: torch.Tensor, rows: torch.Tensor, runs: list[tuple[int, int, int, int]],
+             masks: list[torch.Tensor | None]) -> torch.Tensor:
+        x = x + self.attn.step(self.ln_1(x), cache, slots, pos, rows, runs, masks)
         return x + self.mlp.step(self.ln_2(x))
 
 
@@ -279,8 +283,8 @@ class MetaFilter(nn.Module):
         return (x_hat - self.x_mean) / self.x_std, log_var, aux
 
     def _encode(self, z: torch.Tensor, keep_kv: bool, gap_at: torch.Tensor | None):
-        """Final-layer features (B, T, d) and, if asked, each layer's (B, T, 2, H, dh) keys and
-        values in the cache layout."""
+        """Final-layer features (B, T, d) and, if asked, each layer's keys and values
+        (2, B, H, T, dh), in the cache layout."""
         B, T, _ = z.shape
         t = torch.arange(T, device=z.device)
         h = self.wte(z) + self.wpe(t)  # (B, T, d)
@@ -291,7 +295,7 @@ class MetaFilter(nn.Module):
         for block in self.blocks:
             h, k, v = block(h)
             if keep_kv:
-                kv.append(torch.stack([k.transpose(1, 2), v.transpose(1, 2)], dim=2))
+                kv.append(torch.stack([k, v]))
         return h, kv
 
     def _std(self, log_var: torch.Tensor) -> torch.Tensor:
@@ -310,15 +314,25 @@ class MetaFilter(nn.Module):
         return x_hat, self._std(log_var)
 
     @torch.jit.export
+    def cache_layout(self) -> str:
+        """The dimensions of ``new_cache``'s tensor, in order (engines check it: models
+        exported before this layout had (layer, slot, pos, kv, head, dh))."""
+        return "layer,kv,slot,head,pos,dh"
+
+    @torch.jit.export
     def new_cache(self, n_slots: int) -> torch.Tensor:
-        """An empty KV cache for ``n_slots`` streams: (n_layer, n_slots, n_ctx, 2, H, dh)."""
-        return torch.zeros(self.n_layer, n_slots, self.n_ctx, 2, self.n_head, self.d_head,
+        """An empty KV cache for ``n_slots`` streams: (n_layer, 2, n_slots, H, n_ctx, dh).
+
+        Each stream's keys (and values) of one layer and head are contiguous along the
+        positions, and consecutive slots follow each other, so the streams of consecutive
+        slots are read by ``step`` as one strided view."""
+        return torch.zeros(self.n_layer, 2, n_slots, self.n_head, self.n_ctx, self.d_head,
                            dtype=self.in_mean.dtype, device=self.in_mean.device)
 
     @torch.jit.export
     def prefill(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
                 gap_at: torch.Tensor | None = None):
-        """Encode windows w (B, T, 3) raw into ``cache[:, slots, :T]``.
+        """Encode windows w (B, T, 3) raw into positions 0..T-1 of ``slots``' cache.
 
         Returns the estimates at every position, as ``forward(w, gap_at)`` does: (B, T, n_x)
         twice.
@@ -327,27 +341,76 @@ class MetaFilter(nn.Module):
         T = z.shape[1]
         h, kv = self._encode(z, True, gap_at)
         for layer in range(self.n_layer):
-            cache[layer, slots, :T] = kv[layer]
+            cache[layer, :, :, :, :T].index_copy_(1, slots, kv[layer])
         x_hat, log_var = self._outputs(h, z)
         return x_hat, self._std(log_var)
+
+    def _runs(self, slots: list[int], pos: list[int]):
+        """Split a step's rows into runs of consecutive slots: ``(r0, r1, s0, n_keys)`` for
+        rows r0..r1-1 in slots s0.. (in row order), n_keys the longest window of the run."""
+        runs: list[tuple[int, int, int, int]] = []
+        r0 = 0
+        for r in range(1, len(slots) + 1):
+            if r == len(slots) or slots[r] != slots[r - 1] + 1:
+                runs.append((r0, r, slots[r0], max(pos[r0:r]) + 1))
+                r0 = r
+        return runs
+
+    def _layout(self, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor,
+                dtype: torch.dtype):
+        """Where a step reads and writes the cache, worked out once for every layer: the
+        runs of consecutive slots, their key masks and the rows of the new keys and values
+        (see ``CausalSelfAttention.step``)."""
+        if pos.shape[0] == 1:  # a lone stream: no mask, written through a view
+            no_mask: list[torch.Tensor | None] = [None]
+            return [(0, 1, int(slots[0]), int(pos[0]) + 1)], no_mask, pos
+        pos_l: list[int] = pos.tolist()
+        slots_l: list[int] = slots.tolist()
+        runs = self._runs(slots_l, pos_l)
+        # Additive key masks: a run whose rows' windows differ in length hides, from each
+        # row, the positions past its own.
+        masks: list[torch.Tensor | None] = []
+        far: torch.Tensor | None = None
+        for r0, r1, _, n_keys in runs:
+            if min(pos_l[r0:r1]) + 1 == n_keys:
+                masks.append(None)
+                continue
+            if far is None:
+                keys = torch.arange(max(pos_l) + 1, device=pos.device)
+                far = torch.zeros(pos.shape[0], 1, 1, keys.shape[0], dtype=dtype,
+                                  device=pos.device).masked_fill(
+                    (keys[None, :] > pos[:, None])[:, None, None], float("-inf"))
+            masks.append(far[r0:r1, :, :, :n_keys])
+        return runs, masks, self._cache_rows(cache, slots, pos)
+
+    def _cache_rows(self, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor):
+        """Where the new keys and values of (slot, pos) go in one layer's cache seen as rows
+        of dh: (B * 2 * H,), ordered as (stream, key|value, head), the order of qkv."""
+        S, H, N = cache.shape[2], self.n_head, self.n_ctx
+        kv = torch.arange(2, device=pos.device)[None, :, None]
+        head = torch.arange(H, device=pos.device)[None, None, :]
+        return (((kv * S + slots[:, None, None]) * H + head) * N + pos[:, None, None]).reshape(-1)
 
     @torch.jit.export
     def step(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, pos: torch.Tensor,
              after_gap: torch.Tensor | None = None):
         """Append one raw sample w (B, 3) per stream at position ``pos`` (B,) of its slot.
 
-        Stream b attends to positions 0..pos[b] of ``cache[:, slots[b]]``, which must hold
-        that stream's earlier samples (pos[b] < n_ctx). after_gap (B,) bool, optional: the
-        sample follows a gap in its window (as ``gap_at <= pos`` in ``forward``). Returns
-        x_hat, x_std (B, n_x).
+        Stream b attends to positions 0..pos[b] of its slot ``slots[b]``, which must hold
+        that stream's earlier samples (pos[b] < n_ctx); slots are distinct. after_gap (B,)
+        bool, optional: the sample follows a gap in its window (as ``gap_at <= pos`` in
+        ``forward``). Returns x_hat, x_std (B, n_x).
+
+        Any slots are valid; the step is fastest when rows are sorted by slot and the slots
+        are consecutive (one strided view of the cache per layer, see ``_runs``).
         """
         z = self.normalise(w)  # (B, 3)
         h = self.wte(z) + self.wpe(pos)  # (B, d)
         if after_gap is not None:
             h = h + after_gap.to(h.dtype)[:, None] * self.wge
-        n_keys = int(pos.max().item()) + 1
+        runs, masks, rows = self._layout(cache, slots, pos, h.dtype)
         for layer, block in enumerate(self.blocks):
-            h = block.step(h, cache[layer], slots, pos, n_keys)
+            h = block.step(h, cache[layer], slots, pos, rows, runs, masks)
         x_hat, log_var = self._outputs(h, z, True)
         return x_hat, self._std(log_var)
 

@@ -18,12 +18,19 @@ alone lose it, and x1 degrades past N. The paper's reference, a full recompute o
 samples at every step, is :class:`FullWindowMetaFilter`.
 
 All streams share one cache tensor (one slot per stream), so :meth:`MetaFilterEngine.step_many`
-advances many streams, of different lengths, in one batched model call. The engine is not
-thread-safe: call it from one thread.
+advances many streams, of different lengths, in one batched model call. Cache layout (models
+exported with ``cache_layout()``): ``(layer, key|value, slot, head, position, d_head)``, so the
+streams of consecutive slots are one strided view per layer and a step reads every stream's
+cache where it lies, without gathering it. The engine gives out the lowest free slot and
+hands the model a round's rows sorted by slot, so a round of the streams opened together is
+one view. Files exported before that layout ((layer, slot, position, key|value, head,
+d_head), a gather per step) still load and give the same estimates, only slower.
+The engine is not thread-safe: call it from one thread.
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 import os
 from dataclasses import dataclass
@@ -85,27 +92,37 @@ class MetaFilterEngine:
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
+        self.n_x: int = int(self.meta["config"]["n_x"])
         self.anchor: int = int(self.meta["config"].get("anchor", 0))
         self.keep = (self.n_ctx - self.anchor) // 2  # latest samples kept at a rebuild
         if not 0 <= self.anchor < self.n_ctx - 1:
             raise ValueError(f"model anchor {self.anchor} does not fit its n_ctx {self.n_ctx}")
         self.max_streams = max_streams
         self._capacity = 0
+        # Older exported files have no cache_layout(): their cache is slot-major at dim 1.
+        self.strided_cache = hasattr(self.model, "cache_layout")
+        self._slot_dim = 2 if self.strided_cache else 1
         with torch.inference_mode():
             self.cache = self.model.new_cache(0)
-        self._free: list[int] = []
+        self._free: list[int] = []  # a heap: the lowest free slot first keeps streams packed
         self._grow(min(8, max_streams))
 
     @property
     def n_open(self) -> int:
         return self._capacity - len(self._free)
 
+    @property
+    def n_slots(self) -> int:
+        """Streams the cache tensor has room for now (it grows up to ``max_streams``)."""
+        return int(self.cache.shape[self._slot_dim])
+
     def _grow(self, capacity: int) -> None:
         """Enlarge the cache to ``capacity`` slots (doubling, so amortised O(1) per stream)."""
         with torch.inference_mode():
             extra = self.model.new_cache(capacity - self._capacity)
-            self.cache = torch.cat([self.cache, extra], dim=1)
-        self._free.extend(range(capacity - 1, self._capacity - 1, -1))
+            self.cache = torch.cat([self.cache, extra], dim=self._slot_dim)
+        for slot in range(self._capacity, capacity):
+            heapq.heappush(self._free, slot)
         self._capacity = capacity
 
     def open(self) -> MetaStream:
@@ -113,19 +130,59 @@ class MetaFilterEngine:
             if self._capacity >= self.max_streams:
                 raise CapacityError(f"all {self.max_streams} meta-filter streams are in use")
             self._grow(min(self.max_streams, max(1, 2 * self._capacity)))
-        slot = self._free.pop()
+        slot = heapq.heappop(self._free)
         return MetaStream(slot=slot, history=np.zeros((self.n_ctx, 3)),
                           prefix=np.zeros((self.anchor, 3)))
 
     def close(self, stream: MetaStream) -> None:
         if stream.open:
             stream.open = False
-            self._free.append(stream.slot)
+            heapq.heappush(self._free, stream.slot)
 
     @staticmethod
     def reset(stream: MetaStream) -> None:
         stream.n_seen = stream.pos = 0
         stream.gapped = False
+
+    def latest_in_window(self, n: int) -> int:
+        """How many of the latest samples the window holds after n samples (besides the kept
+        prefix once it has been rebuilt): n up to n_ctx, then from ``keep`` up to
+        ``n_ctx - anchor``, rebuilt back to ``keep`` when full."""
+        if n <= self.n_ctx:
+            return n
+        return self.keep + (n - self.n_ctx - 1) % (self.n_ctx - self.anchor - self.keep + 1)
+
+    def restore(self, streams: list[MetaStream], w: np.ndarray) -> list[Estimate]:
+        """Bring fresh streams, in one batched pass, to where streaming the raw samples
+        w (B, n, 3) one by one would have left them: the same window, cache contents and
+        counters. Returns each stream's estimate at k = n - 1 (a stream restored from its
+        record, e.g. after a restart; the benchmarks start long streams this way)."""
+        w = np.asarray(w, dtype=np.float64)
+        B, n = w.shape[:2]
+        if w.shape != (len(streams), n, 3) or n < 1 or not np.isfinite(w).all():
+            raise ValueError(f"expected finite samples of shape ({len(streams)}, n >= 1, 3), "
+                             f"got {w.shape}")
+        if any(not s.open or s.n_seen for s in streams):
+            raise ValueError("restore takes fresh, open streams")
+        latest = self.latest_in_window(n)
+        gapped = n > self.n_ctx and self.anchor > 0
+        window = np.concatenate([w[:, :self.anchor], w[:, n - latest:]], axis=1) if gapped \
+            else w[:, n - latest:]
+        slots = torch.tensor([s.slot for s in streams])
+        with torch.inference_mode():
+            x = torch.from_numpy(window).float()
+            if gapped:
+                gap_at = torch.full((B,), self.anchor, dtype=torch.long)
+                mean, std = self.model.prefill(x, self.cache, slots, gap_at)
+            else:
+                mean, std = self.model.prefill(x, self.cache, slots)
+        mean, std = mean[:, -1].double().numpy(), std[:, -1].double().numpy()
+        kept = np.arange(max(0, n - self.n_ctx), n)  # the history ring: the last n_ctx samples
+        for i, s in enumerate(streams):
+            s.history[kept % self.n_ctx] = w[i, kept]
+            s.prefix[:min(n, self.anchor)] = w[i, :self.anchor]
+            s.n_seen, s.pos, s.gapped = n, window.shape[1], gapped
+        return [Estimate(k=n - 1, x_hat=mean[i], x_std=std[i]) for i in range(B)]
 
     def step_many(self, streams: list[MetaStream], u: np.ndarray, y: np.ndarray) -> list:
         """Advance each stream by one sample in one batched call.
@@ -156,16 +213,19 @@ class MetaFilterEngine:
                 results[i] = ValueError("u and y must be finite numbers")
             else:
                 (refill if s.pos == self.n_ctx else extend).append(i)
+        extend.sort(key=lambda i: streams[i].slot)  # consecutive slots: one view of the cache
         with torch.inference_mode():
             if extend:
-                slots = torch.from_numpy(np.array([streams[i].slot for i in extend]))
-                pos = torch.from_numpy(np.array([streams[i].pos for i in extend]))
-                w = torch.from_numpy(tokens[extend]).float()
+                # One conversion for slot, position and gap flag (a step is ~150 small
+                # operations, so each conversion saved shows).
+                where = torch.from_numpy(np.array([(streams[i].slot, streams[i].pos,
+                                                    streams[i].gapped) for i in extend]))
+                w = torch.from_numpy(tokens[extend].astype(np.float32))
                 if self.anchor:
-                    gapped = torch.from_numpy(np.array([streams[i].gapped for i in extend]))
-                    mean, std = self.model.step(w, self.cache, slots, pos, gapped)
+                    mean, std = self.model.step(w, self.cache, where[:, 0], where[:, 1],
+                                                where[:, 2])
                 else:
-                    mean, std = self.model.step(w, self.cache, slots, pos)
+                    mean, std = self.model.step(w, self.cache, where[:, 0], where[:, 1])
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             if refill:
                 # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
@@ -183,8 +243,9 @@ class MetaFilterEngine:
         return results
 
     def _commit(self, streams, rows, tokens, mean, std, results, new_pos) -> None:
-        mean, std = mean.double().numpy(), std.double().numpy()
-        ok = np.isfinite(mean).all(axis=1) & np.isfinite(std).all(axis=1)
+        both = torch.cat([mean, std], dim=1).double().numpy()  # (B, 2 * n_x)
+        ok = np.isfinite(both).all(axis=1)
+        mean, std = both[:, :self.n_x], both[:, self.n_x:]
         for j, i in enumerate(rows):
             s = streams[i]
             if not ok[j]:
