@@ -37,11 +37,9 @@ SET_slow_prbs := --inputs slow_prbs --n 50 --T 500 --seed 4
 SET_steps := --inputs steps --n 50 --T 500 --seed 5
 SET_sines := --inputs sines --n 50 --T 1000 --seed 6
 report: $(VENV)/.installed
-	for k in $(KINDS); do \
-		$(PY) -m training.dataset $(SET_$$k) --out $(RUNS)/test_$$k.npz --quiet && \
-		$(PY) -m training.evaluate --test-set $(RUNS)/test_$$k.npz --out $(RUNS)/eval_$$k \
-			--model $(MODEL) --quiet || exit 1; \
-	done
+	$(foreach k,$(KINDS),$(PY) -m training.dataset $(SET_$(k)) --out $(RUNS)/test_$(k).npz \
+		--quiet && $(PY) -m training.evaluate --test-set $(RUNS)/test_$(k).npz \
+		--out $(RUNS)/eval_$(k) --model $(MODEL) --quiet &&) true
 	$(PY) -m training.dataset --n 100 --T 2000 --seed 2 --out $(RUNS)/test_T2000_seed2.npz
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000 \
 		--model $(MODEL)
@@ -51,8 +49,6 @@ report: $(VENV)/.installed
 	$(PY) -m service.bench --model $(MODEL) --steps 2000 --json $(RUNS)/bench.json
 
 reference: $(VENV)/.installed
-	for k in $(KINDS); do \
-		$(PY) -m training.dataset $(SET_$$k) --out $(RUNS)/test_$$k.npz --quiet && \
-		$(PY) -m training.evaluate --test-set $(RUNS)/test_$$k.npz --out $(RUNS)/ref_$$k \
-			--backends class_pf --instances 0:10 --quiet --no-figures || exit 1; \
-	done
+	$(foreach k,$(KINDS),$(PY) -m training.dataset $(SET_$(k)) --out $(RUNS)/test_$(k).npz \
+		--quiet && $(PY) -m training.evaluate --test-set $(RUNS)/test_$(k).npz \
+		--out $(RUNS)/ref_$(k) --backends class_pf --instances 0:10 --quiet --no-figures &&) true
