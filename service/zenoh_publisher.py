@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from service.sessions import estimate_payload
+
 if TYPE_CHECKING:
     from service.filters.base import Estimate
     from service.metrics import Metrics
@@ -70,11 +72,8 @@ LOSSES = {
 
 
 def x_hat_payload(sid: str, est: Estimate, backend: str) -> str:
-    out = {"session_id": sid, "k": est.k, "x_hat": est.x_hat.tolist(),
-           "x_std": est.x_std.tolist()}
-    if est.in_support is not None:
-        out["in_support"] = est.in_support
-    return json.dumps(out | {"backend": backend})
+    # the one builder of the estimate's JSON, shared with /sessions/{id}/events
+    return json.dumps(estimate_payload(sid, backend, est))
 
 
 class Publications:

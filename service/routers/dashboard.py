@@ -18,6 +18,7 @@ from fastapi import APIRouter, FastAPI, Query
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from service.errors import InvalidInputError, error_responses
 from service.routers.deps import StoreDep
 from service.schemas import SessionId, SessionPage, SessionView
 from service.sessions import Session
@@ -46,7 +47,8 @@ async def dashboard_session(session_id: str) -> FileResponse:
 
 # The routes answer JSONResponse (no second validation of what the store built); the models
 # are the documentation, as in routers.sessions.
-@router.get("/dashboard/api/sessions", response_model=SessionPage)
+@router.get("/dashboard/api/sessions", response_model=SessionPage,
+            responses=error_responses(InvalidInputError))
 async def session_page(store: StoreDep,
                        offset: Annotated[int, Query(ge=0)] = 0,
                        limit: Annotated[int, Query(ge=1, le=PAGE_MAX)] = 50,
@@ -60,7 +62,8 @@ async def session_page(store: StoreDep,
                          "limit": limit, "sessions": [s.summary(now) for s in page]})
 
 
-@router.get("/dashboard/api/view", response_model=SessionView)
+@router.get("/dashboard/api/view", response_model=SessionView,
+            responses=error_responses(InvalidInputError))
 async def session_view(store: StoreDep, session_id: Annotated[SessionId, Query()],
                        history: bool = True) -> JSONResponse:
     """What the session page draws: the session's info and the samples and estimates of its

@@ -6,7 +6,8 @@ from fastapi import APIRouter, Request
 from starlette.background import BackgroundTask
 from starlette.responses import StreamingResponse
 
-from service.events import EventHub
+from service.errors import InvalidInputError, UnknownSessionError, error_responses
+from service.events import EventHub, TooManyReadersError
 from service.routers.deps import StoreDep
 
 router = APIRouter(tags=["events"])
@@ -15,8 +16,8 @@ router = APIRouter(tags=["events"])
 @router.get("/sessions/{session_id}/events", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}},
                              "description": "one event per estimate, the JSON of Zenoh"},
-                       404: {"description": "unknown session"},
-                       503: {"description": "too many event streams open"}})
+                       **error_responses(UnknownSessionError, InvalidInputError,
+                                         TooManyReadersError)})
 async def session_events(session_id: str, request: Request, store: StoreDep,
                          with_sample: bool = False) -> StreamingResponse:
     """Every estimate of the session from now on, in order, whichever transport brought its
