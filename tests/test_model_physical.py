@@ -57,7 +57,8 @@ def test_streaming_engine_stays_physical_for_extreme_inputs(tmp_path):
     streams = [engine.open() for _ in range(3)]
     w = extreme_windows(rng, 3, 2 * CFG.n_ctx + 5)  # past n_ctx: the window is rebuilt
     for k in range(w.shape[1]):
-        out = engine.step_many(streams, w[:, k, :2], w[:, k, 2:])
+        with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: on purpose
+            out = engine.step_many(streams, w[:, k, :2], w[:, k, 2:])
         for est in out:
             assert_physical(np.asarray(est.x_hat)[None])
 
