@@ -265,18 +265,14 @@ class MetaFilter(nn.Module):
             v = self.var_head(h.detach())
         return self._physical(t), v.clamp(-12.0, 8.0)
 
-    def forward_normalised(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
-        """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x).
+    @torch.jit.unused
+    def forward_train(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
+        """z (B, T, 3) normalised, T <= n_ctx -> normalised mean and log-variance (B, T, n_x)
+        and the auxiliary parameter head's output (B, T, n_aux) (None without one). Training
+        only.
 
         gap_at (B,) long, optional: window b has a gap before position gap_at[b] (samples
         from there on are not contiguous with the ones before); T or more means no gap."""
-        mean, log_var, _ = self.forward_train(z, gap_at)
-        return mean, log_var
-
-    @torch.jit.unused
-    def forward_train(self, z: torch.Tensor, gap_at: torch.Tensor | None = None):
-        """As ``forward_normalised``, plus the auxiliary parameter head's output (B, T, n_aux)
-        (None without one). Training only."""
         h, _ = self._encode(z, False, gap_at)
         x_hat, log_var = self._outputs(h, z)
         aux = self.param_head(self.ln_f(h)) if hasattr(self, "param_head") else None
@@ -306,7 +302,7 @@ class MetaFilter(nn.Module):
         """w (B, T, 3) raw ``(u1, u2, y)``, T <= n_ctx -> x_hat, x_std (B, T, n_x) raw.
 
         Position t of the output is the estimate from samples 0..t of the window. gap_at
-        (B,) long, optional: see ``forward_normalised``.
+        (B,) long, optional: see ``forward_train``.
         """
         z = self.normalise(w)
         h, _ = self._encode(z, False, gap_at)
