@@ -154,11 +154,12 @@ def export_checkpoint(ckpt: str | os.PathLike, path: str | os.PathLike) -> dict:
     """Export the model of a checkpoint (e.g. of an interrupted run) with its summary: the
     weight average when the run kept one, else the last weights."""
     ck = load_checkpoint(ckpt)
-    model = MetaFilter(ModelConfig(**ck["model_cfg"]))  # the config it was trained with
+    cfg = ModelConfig(**ck["model_cfg"])  # the config it was trained with
+    model = MetaFilter(cfg)
     model.load_state_dict(ck["ema"] if ck.get("ema") is not None else ck["model"])
     summary = training_summary(ck["cfg"], model, ck["iter"], ck["elapsed"], ck["history"],
                                ck["cfg"]["device"])
-    export(model, ModelConfig(**ck["model_cfg"]), path, summary)
+    export(model, cfg, path, summary)
     return summary
 
 
