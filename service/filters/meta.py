@@ -44,6 +44,15 @@ from service.filters.base import Estimate
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "meta_filter.pt"
 
 
+def freeze(model: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
+    """The model with its weights folded in as constants (``torch.jit.freeze``), keeping the
+    streaming methods: the same arithmetic without an attribute lookup per parameter use,
+    which a one-stream step (about 150 small operations) is mostly made of overhead for."""
+    keep = [name for name in ("step", "prefill", "new_cache", "cache_layout")
+            if hasattr(model, name)]
+    return torch.jit.freeze(model, preserved_attrs=keep)
+
+
 class CapacityError(RuntimeError):
     """Every cache slot is taken: close a stream first or raise ``max_streams``."""
 
@@ -87,8 +96,8 @@ class MetaFilterEngine:
         if threads:
             torch.set_num_threads(threads)
         extra = {"meta.json": ""}
-        self.model = torch.jit.load(str(model_path), map_location="cpu", _extra_files=extra)
-        self.model.eval()
+        model = torch.jit.load(str(model_path), map_location="cpu", _extra_files=extra)
+        self.model = freeze(model.eval())
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
@@ -243,9 +252,10 @@ class MetaFilterEngine:
         return results
 
     def _commit(self, streams, rows, tokens, mean, std, results, new_pos) -> None:
-        both = torch.cat([mean, std], dim=1).double().numpy()  # (B, 2 * n_x)
-        ok = np.isfinite(both).all(axis=1)
-        mean, std = both[:, :self.n_x], both[:, self.n_x:]
+        # numpy, not torch, for these few numbers: a torch op's dispatch costs more than the
+        # arithmetic, and a one-stream step is mostly such overhead.
+        mean, std = mean.numpy().astype(np.float64), std.numpy().astype(np.float64)
+        ok = np.isfinite(mean).all(axis=1) & np.isfinite(std).all(axis=1)
         for j, i in enumerate(rows):
             s = streams[i]
             if not ok[j]:
