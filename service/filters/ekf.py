@@ -40,7 +40,7 @@ def as_vector(v, n: int, what: str) -> np.ndarray:
         raise ValueError(f"{what} must be {n} numbers, got {v!r}")
     if a.shape != (n,):
         raise ValueError(f"{what} must have shape ({n},), got shape {a.shape}")
-    a = a.astype(np.float64)
+    a = a.astype(np.float64, copy=False)  # callers copy it into their own buffers
     if not np.isfinite(a).all():
         raise ValueError(f"{what} must be finite, got {a.tolist()}")
     return a
@@ -165,9 +165,10 @@ class _KalmanStep:
             self._eval()
         else:
             self._filterpy_step(u, y)
-        with np.errstate(invalid="ignore"):  # a negative variance fails the check below
-            x_std = np.sqrt(self._P_post.diagonal()[:self.n_out])
-        if not (np.isfinite(self._out).all() and np.isfinite(x_std).all()):
+        var = self._P_post.diagonal()[:self.n_out]
+        # A negative (or NaN) variance fails like a non-finite result. Checked before the
+        # square root, so no np.errstate is needed: it costs more than the rest of the checks.
+        if not (np.isfinite(self._out).all() and (var >= 0).all()):
             if self.engine == "filterpy":  # undo: the prior lives in the filterpy object
                 self._kf.x, self._kf.P = self._x.reshape(-1, 1).copy(), self._P.copy()
             raise FloatingPointError(
@@ -176,7 +177,7 @@ class _KalmanStep:
         np.copyto(self._x, self._x_next)
         np.copyto(self._P, self._P_next)
         np.copyto(self._post, self._out[:self._post.size])
-        est = Estimate(self.k, self._x_post[:self.n_out].copy(), x_std)
+        est = Estimate(self.k, self._x_post[:self.n_out].copy(), np.sqrt(var))
         self.k += 1
         return est
 
