@@ -164,16 +164,6 @@ class MicroBatcher:
             self._ready[session] = session.queue[0].arrived
             self._wake.set()
 
-    def step_now(self, session: Queued) -> None:
-        """Inline backends: step ``session``'s queued samples right now, on the event loop
-        (no wake-up of the batcher task), if nothing of it is queued or in a round before."""
-        if not self.backend.inline or session.busy or session in self._ready:
-            self.notify(session)
-            return
-        lanes = self._take_from([session])
-        if lanes:
-            self._apply(lanes, _run_round(self.backend, lanes))
-
     def discard(self, session: Queued) -> None:
         self._ready.pop(session, None)
 

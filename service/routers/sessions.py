@@ -119,10 +119,7 @@ async def post_samples(session_id: str, request: Request) -> JSONResponse:
     U = np.array([s.u for s in samples])  # (n, 2)
     Y = np.array([s.y for s in samples])  # (n, 1)
     job = store.submit(store.get(session_id), U, Y, "http")
-    if job.future.done():  # stepped inline already (EKF): no suspension
-        estimates = job.future.result()
-    else:
-        estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
+    estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
     if isinstance(body, SampleBatch):
         return JSONResponse({"estimates": [estimate_dict(e) for e in estimates]})
     return JSONResponse(estimate_dict(estimates[0]))
