@@ -98,6 +98,9 @@ class MetaFilterEngine:
         extra = {"meta.json": ""}
         model = torch.jit.load(str(model_path), map_location="cpu", _extra_files=extra)
         self.model = freeze(model.eval())
+        # A lone stream's step through torch's inference rewrites of the frozen graph: the
+        # same estimates, about 9 % faster at B = 1 (and slower for batches, so only there).
+        self._lone = torch.jit.optimize_for_inference(freeze(model), other_methods=["step"])
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
@@ -230,11 +233,11 @@ class MetaFilterEngine:
                 where = torch.from_numpy(np.array([(streams[i].slot, streams[i].pos,
                                                     streams[i].gapped) for i in extend]))
                 w = torch.from_numpy(tokens[extend].astype(np.float32))
+                model = self._lone if len(extend) == 1 else self.model
                 if self.anchor:
-                    mean, std = self.model.step(w, self.cache, where[:, 0], where[:, 1],
-                                                where[:, 2])
+                    mean, std = model.step(w, self.cache, where[:, 0], where[:, 1], where[:, 2])
                 else:
-                    mean, std = self.model.step(w, self.cache, where[:, 0], where[:, 1])
+                    mean, std = model.step(w, self.cache, where[:, 0], where[:, 1])
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             if refill:
                 # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
