@@ -46,8 +46,8 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "meta_filter.pt
 
 def freeze(model: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
     """The model with its weights folded in as constants (``torch.jit.freeze``), keeping the
-    streaming methods: the same arithmetic without an attribute lookup per parameter use,
-    which a one-stream step (about 150 small operations) is mostly made of overhead for."""
+    streaming methods: the same arithmetic without an attribute lookup at every use of a
+    parameter (a one-stream step is about 150 small operations, mostly overhead)."""
     keep = [name for name in ("step", "prefill", "new_cache", "cache_layout")
             if hasattr(model, name)]
     return torch.jit.freeze(model, preserved_attrs=keep)
