@@ -153,6 +153,10 @@ def test_wsd_sitting_keeps_the_constant_rate_checkpoint_and_exports_the_decayed_
                         str(ck["iter"] + 3), "--no-progress"])
     assert again.schedule == "wsd" and again.iters == 100_000 and again.stop_at == ck["iter"] + 3
     assert train(again)["iters"] == ck["iter"] + 3
+    assert again.decay_minutes == 0.03  # left out: the run's own
+    # an option given at its default still counts: a sitting without a decay
+    plain = parse_args(["--out", str(tmp_path / "run"), "--resume", "--decay-minutes", "0"])
+    assert plain.decay_minutes == 0.0 and plain.schedule == "wsd"
 
 
 def test_reexport_keeps_the_weights_config_and_summary(tmp_path):

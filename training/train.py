@@ -40,6 +40,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -445,7 +446,11 @@ def parse_args(argv=None) -> TrainConfig:
         if not ckpt.exists():
             p.error(f"--resume: no checkpoint at {ckpt}")
         saved = load_checkpoint(ckpt)["cfg"]
-        given = {k: v for k, v in args.items() if v != p.get_default(k)}
+        # Given: on the command line, even at its default (``--decay-minutes 0`` turns the
+        # decay of a run that had one off); an option left out keeps the run's value.
+        named = {a.split("=")[0] for a in (sys.argv[1:] if argv is None else argv)}
+        given = {k: v for k, v in args.items()
+                 if v != p.get_default(k) or "--" + k.replace("_", "-") in named}
         keep = {"iters", "stop_at", "stop_minutes", "decay_minutes", "max_minutes",
                 "progress", "export", "threads"}
         args = {**saved, **{k: v for k, v in given.items() if k in keep}, "resume": True}
