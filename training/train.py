@@ -40,7 +40,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -419,16 +418,18 @@ def train(cfg: TrainConfig) -> dict:
     return summary
 
 
-def parse_args(argv=None) -> TrainConfig:
+def _parser(defaults: bool = True) -> argparse.ArgumentParser:
+    """The command line; with ``defaults=False`` an option left out is absent from the
+    result (what ``--resume`` needs to tell given options from the run's own)."""
     p = argparse.ArgumentParser(
         prog="python -m training.train", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(TrainConfig):
         if f.name == "extra":
             continue
-        default = f.default
+        default = f.default if defaults else argparse.SUPPRESS
         flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, bool):
+        if isinstance(f.default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
         elif f.name == "preset":
             p.add_argument(flag, choices=sorted(PRESETS), default=default, help="model preset")
@@ -437,9 +438,15 @@ def parse_args(argv=None) -> TrainConfig:
                            help="learning-rate schedule (default: cosine; see above)")
         elif f.name == "inputs":
             p.add_argument(flag, choices=INPUT_KINDS, default=default,
-                           help=f"input kind of the training prior (default: {default})")
+                           help=f"input kind of the training prior (default: {f.default})")
         else:
-            p.add_argument(flag, type=type(default), default=default, help=f"default: {default}")
+            p.add_argument(flag, type=type(f.default), default=default,
+                           help=f"default: {f.default}")
+    return p
+
+
+def parse_args(argv=None) -> TrainConfig:
+    p = _parser()
     args = vars(p.parse_args(argv))
     if args["resume"]:  # a continuation takes its run's config; only the stops are new
         ckpt = Path(os.path.expanduser(args["out"])) / "ckpt.pt"
@@ -448,9 +455,7 @@ def parse_args(argv=None) -> TrainConfig:
         saved = load_checkpoint(ckpt)["cfg"]
         # Given: on the command line, even at its default (``--decay-minutes 0`` turns the
         # decay of a run that had one off); an option left out keeps the run's value.
-        named = {a.split("=")[0] for a in (sys.argv[1:] if argv is None else argv)}
-        given = {k: v for k, v in args.items()
-                 if v != p.get_default(k) or "--" + k.replace("_", "-") in named}
+        given = vars(_parser(defaults=False).parse_args(argv))
         keep = {"iters", "stop_at", "stop_minutes", "decay_minutes", "max_minutes",
                 "progress", "export", "threads"}
         args = {**saved, **{k: v for k, v in given.items() if k in keep}, "resume": True}
