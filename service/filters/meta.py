@@ -100,6 +100,7 @@ class MetaFilterEngine:
         self.model = freeze(model.eval())
         # A lone stream's step through torch's inference rewrites of the frozen graph: the
         # same estimates, about 9 % faster at B = 1 (and slower for batches, so only there).
+        # Its own frozen copy: optimize_for_inference rewrites the module it is given.
         self._lone = torch.jit.optimize_for_inference(freeze(model), other_methods=["step"])
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
