@@ -19,6 +19,7 @@ from fastapi import FastAPI
 from service.backends import Backends
 from service.errors import install_handlers
 from service.events import EventHub
+from service.fastpath import SamplesFastPath
 from service.metrics import Metrics
 from service.routers import dashboard, events, health, sessions
 from service.sessions import SessionStore
@@ -72,6 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="In-context state estimation for the evaporation-process class: "
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
     install_handlers(app)
+    app.add_middleware(SamplesFastPath)  # POST /sessions/{id}/samples, the hot path
     app.include_router(sessions.router)
     app.include_router(health.router)
     app.include_router(events.router)

@@ -18,7 +18,6 @@ thread-safe) is ever called from.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -175,8 +174,10 @@ class MetaBackend(Backend):
     def step_many(self, filters, U, Y):
         out = self.engine.step_many(filters, U, Y)
         inside = self.input_support.contains(np.asarray(U, dtype=np.float64))
-        return [dataclasses.replace(r, in_support=bool(ok)) if isinstance(r, Estimate) else r
-                for r, ok in zip(out, inside, strict=True)]
+        # Estimate(...) rather than dataclasses.replace: replace introspects the fields on
+        # every call, which measured as the worker's largest cost after the model itself.
+        return [Estimate(r.k, r.x_hat, r.x_std, bool(ok)) if isinstance(r, Estimate) else r
+                for r, ok in zip(out, inside.tolist(), strict=True)]
 
 
 class Backends:

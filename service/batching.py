@@ -52,6 +52,7 @@ class Queued(Protocol):
 
     filter: Any
     queue: deque[Job]
+    pending: int  # samples in ``queue`` not yet taken by a round
     busy: bool
     closed: str | None
     k: int
@@ -211,6 +212,7 @@ class MicroBatcher:
                     break
             while session.queue and session.queue[0].taken == session.queue[0].n:
                 session.queue.popleft()
+            session.pending -= len(samples)
             if samples:
                 session.busy = True
                 lanes.append((session, session.filter, samples))
@@ -240,6 +242,7 @@ class MicroBatcher:
                     job.fail(err)
                     if job in session.queue:  # its samples not taken yet are dropped
                         session.queue.remove(job)
+                        session.pending -= job.n - job.taken
             self.notify(session)
         for transport, c in counts.items():
             self.backend.samples[transport].inc(c)

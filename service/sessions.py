@@ -135,6 +135,7 @@ class Session:
     n_outside_support: int = 0  # samples whose input lay outside the model's input support
     rate: RateMeter = field(default_factory=RateMeter)
     queue: deque[Job] = field(default_factory=deque)
+    pending: int = 0  # samples queued and not yet taken by a round (kept, not summed: O(1))
     busy: bool = False  # samples of it are in a round right now
     closed: str | None = None  # why it was closed, once closed
     open_task: asyncio.Task | None = None
@@ -144,10 +145,6 @@ class Session:
         self.window.push(u, y, est)
         if est.in_support is False:
             self.n_outside_support += 1
-
-    @property
-    def pending(self) -> int:
-        return sum(job.n - job.taken for job in self.queue)
 
     def closed_error(self) -> EvapError:
         return UnknownSessionError(f"session {self.id!r} was {self.closed}")
@@ -312,6 +309,7 @@ class SessionStore:
                              f"{self.settings.max_pending} (EVAP_MAX_PENDING)")
         job = Job(s, U, Y, transport, asyncio.get_running_loop().create_future())
         s.queue.append(job)
+        s.pending += n
         s.last_seen, s.last_seen_at = job.arrived, time.time()
         s.rate.add(job.arrived, n)
         # Even an inline backend steps in the batcher's next round, not here: the samples of
@@ -337,6 +335,7 @@ class SessionStore:
         err = err or s.closed_error()
         while s.queue:
             s.queue.popleft().fail(err)
+        s.pending = 0
         if s.filter is not None:
             f, s.filter = s.filter, None
             fut = asyncio.get_running_loop().run_in_executor(s.backend.executor,

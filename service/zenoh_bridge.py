@@ -150,16 +150,20 @@ class ZenohBridge:
     # --- event loop ---------------------------------------------------------------------
     def _drain(self) -> None:
         self._drain_due = False  # before draining: a message appended from now on re-arms it
-        for _ in range(DRAIN_MAX):
-            if not self._inbox:
-                return
-            self._handle(*self._inbox.popleft())
-        if not self._drain_due:  # more left: let other work run, then go on
+        n = 0
+        try:
+            while n < DRAIN_MAX and self._inbox:
+                n += 1
+                self._handle(*self._inbox.popleft())
+        finally:
+            # One increment per drain, not per message: under an EKF burst py-spy found a
+            # quarter of the loop's samples in counter increments (each takes a lock).
+            self.metrics.zenoh_received.inc(n)
+        if self._inbox and not self._drain_due:  # more left: let other work run, then go on
             self._drain_due = True
             self._loop.call_soon(self._drain)
 
     def _handle(self, key: str, payload: bytes) -> None:
-        self.metrics.zenoh_received.inc()
         sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk
         try:
             U, Y = parse_payload(payload)

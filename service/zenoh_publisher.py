@@ -1,7 +1,10 @@
 """The service's Zenoh publications: one thread, a publisher per key, nothing lost silently.
 
 Every estimate (``evap/<id>/x_hat``) and error message (``evap/<id>/error``) goes through a
-bounded queue to one publisher thread, so the event loop never waits on the network.
+bounded queue to one publisher thread, so the event loop never waits on the network. The
+queue is a deque (appends are atomic under the GIL, no lock) and the thread is woken only
+when it sleeps: with a ``queue.Queue`` (a lock and a condition per message) py-spy found a
+fifth of the event loop's samples in ``put`` under a Zenoh burst.
 
 - Each key has its own declared publisher with *blocking* congestion control: when Zenoh's
   transmission queue is full the thread waits for it to drain. (Zenoh's default for a put is
@@ -14,14 +17,15 @@ bounded queue to one publisher thread, so the event loop never waits on the netw
   session, reported on ``evap/<id>/error`` within ``SWEEP_S`` (``n_lost``, and which k in
   ``detail``). The bridge reports the sample messages its inbox had no room for the same way.
 - ``evap_zenoh_published_total{topic}`` counts the messages handed to Zenoh (``put``
-  returned), not the calls.
+  returned), not the calls; the thread adds its count each time its queue runs empty and at
+  least every ``SWEEP_S``.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -82,7 +86,11 @@ class Publications:
     def __init__(self, session: zenoh.Session, metrics: Metrics, maxsize: int):
         self._z = session
         self._metrics = metrics
-        self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
+        self._queue: collections.deque = collections.deque()  # (key, owner, body, topic)
+        self._maxsize = maxsize
+        self._wake = threading.Event()
+        self._sleeping = False  # the thread is (about to be) waiting on _wake
+        self._closing = False
         self._losses: dict[tuple[str, str], Loss] = {}  # (session id, reason) -> Loss
         self._lock = threading.Lock()  # guards _losses (written from any thread)
         # publisher thread only:
@@ -90,13 +98,15 @@ class Publications:
         self._thread = threading.Thread(target=self._run, name="evap-zenoh-pub", daemon=True)
         published = metrics.zenoh_published
         self._published = {t: published.labels(topic=t) for t in ("x_hat", "error")}
+        self._n_published = dict.fromkeys(self._published, 0)  # not yet added to the counters
 
     def start(self) -> None:
         self._thread.start()
 
     def close(self) -> None:
         """Publish what is queued, then undeclare every publisher (blocking: a thread's job)."""
-        self._queue.put(None)  # blocking put: the sentinel must get in even when full
+        self._closing = True
+        self._wake.set()
         self._thread.join()
 
     @property
@@ -123,40 +133,59 @@ class Publications:
             loss.add(k)
 
     def _enqueue(self, key: str, owner, body, topic: str, k: int | None) -> None:
-        try:
-            self._queue.put_nowait((key, owner, body, topic))
-        except queue.Full:  # bounded: a stalled network never grows the service's memory
+        if len(self._queue) >= self._maxsize:  # bounded: a stalled network never grows memory
             sid = key.split("/")[1]
             if topic == "x_hat":
                 self.lost(sid, "publish_queue_full", k)
             else:  # an error message that cannot be queued: counted only
                 self._metrics.zenoh_dropped.labels(reason="publish_queue_full").inc()
+            return
+        self._queue.append((key, owner, body, topic))
+        # Append, then look: the thread says it sleeps, then looks once more before it
+        # waits, so (the GIL orders the two) one of the two sides always sees the other.
+        if self._sleeping:
+            self._wake.set()
 
     # --- publisher thread -------------------------------------------------------------------
     def _run(self) -> None:
-        report_due = sweep_due = time.monotonic() + SWEEP_S
+        due = time.monotonic() + SWEEP_S  # the next housekeeping: loss reports, sweep
+        pending = self._queue
         while True:
-            try:
-                item = self._queue.get(timeout=SWEEP_S)
-            except queue.Empty:
-                item = ()
-            if item is None:
-                break
-            if item:
-                self._publish(*item)
+            if not pending:
+                self._count_published()
+                if self._closing:
+                    break
+                self._sleeping = True
+                if not pending and not self._closing:
+                    self._wake.wait(timeout=max(0.0, due - time.monotonic()))
+                self._sleeping = False
+                self._wake.clear()
+            while pending:  # in arrival order, with housekeeping at least every SWEEP_S
+                self._publish(*pending.popleft())
+                if time.monotonic() >= due:
+                    break
             now = time.monotonic()
-            # Losses are reported every SWEEP_S: one message per session and period under a
-            # sustained overload, not one per loss.
-            if self._losses and now >= report_due:
-                self._report_losses()
-                report_due = now + SWEEP_S
-            if now >= sweep_due:
+            if now >= due:
+                # Losses are reported every SWEEP_S: one message per session and period
+                # under a sustained overload, not one per loss.
+                if self._losses:
+                    self._report_losses()
                 self._sweep()
-                sweep_due = now + SWEEP_S
+                self._count_published()
+                due = now + SWEEP_S
         self._report_losses()
+        self._count_published()
         for pub, _ in self._pubs.values():
             self._undeclare(pub)
         self._pubs.clear()
+
+    def _count_published(self) -> None:
+        # Counters added to in bulk: a prometheus counter takes a lock, and one increment
+        # per message in two threads convoyed on it under a burst (see zenoh_bridge._drain).
+        for topic, n in self._n_published.items():
+            if n:
+                self._published[topic].inc(n)
+                self._n_published[topic] = 0
 
     def _publish(self, key: str, owner: Session | None, body, topic: str) -> None:
         payload = x_hat_payload(*body) if topic == "x_hat" else body
@@ -174,7 +203,7 @@ class Publications:
             log.exception("cannot publish on %s", key)
             self._metrics.zenoh_dropped.labels(reason="publish_failed").inc()
             return
-        self._published[topic].inc()
+        self._n_published[topic] += 1
 
     def _report_losses(self) -> None:
         with self._lock:

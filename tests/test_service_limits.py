@@ -6,6 +6,7 @@ import httpx
 from conftest import wait_for
 
 SAMPLE = {"u": [191.713, 215.888], "y": [49.743]}
+HUGE_U = {"u": [1e300, 1e300], "y": [49.0]}  # finite input, the EKF's prediction overflows
 
 
 def test_idle_sessions_are_evicted(serve):
@@ -43,6 +44,14 @@ def test_backlog_limit_per_session(serve):
         assert http.get(f"/sessions/{sid}").json()["k"] == -1
         r = http.post(f"/sessions/{sid}/samples", json={"samples": [SAMPLE] * 5})
         assert [e["k"] for e in r.json()["estimates"]] == [0, 1, 2, 3, 4]
+        # A batch that fails at its second sample: the samples after it are dropped, and
+        # the whole backlog is free again (the queued-sample count follows every path).
+        r = http.post(f"/sessions/{sid}/samples", json={"samples": [SAMPLE, HUGE_U] + [SAMPLE] * 3})
+        assert r.status_code == 422 and r.json()["error"] == "non_finite_estimate"
+        info = http.get(f"/sessions/{sid}").json()
+        assert info["k"] == 5 and info["pending"] == 0
+        r = http.post(f"/sessions/{sid}/samples", json={"samples": [SAMPLE] * 5})
+        assert [e["k"] for e in r.json()["estimates"]] == [6, 7, 8, 9, 10]
 
 
 def test_graceful_shutdown_exits_cleanly(serve):

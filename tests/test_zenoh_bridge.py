@@ -66,6 +66,7 @@ def test_samples_in_estimates_out_in_order(peer, zserver):
     data = experiments(1, 150, seed=3)
     sid = "zenoh-e2e"  # unknown: created with the default backend (ekf, nominal)
     pub = _publisher(session, f"evap/{sid}/samples")
+    m0 = httpx.get(zserver.url + "/metrics").text
     for uk, yk in zip(data["u"][0], data["y"][0], strict=True):
         pub.put(json.dumps({"u": uk.tolist(), "y": yk.tolist()}))
     got = _collect(inbox, f"evap/{sid}/x_hat", 150)
@@ -77,6 +78,14 @@ def test_samples_in_estimates_out_in_order(peer, zserver):
     with httpx.Client(base_url=zserver.url) as http:
         info = http.get(f"/sessions/{sid}").json()
     assert info["backend"] == "ekf" and info["k"] == 149
+    # Counted once each: the messages received, the estimates handed to Zenoh.
+    received, published = "evap_zenoh_received_total ", 'evap_zenoh_published_total{topic="x_hat"}'
+
+    def counted() -> tuple[float, float]:
+        m1 = httpx.get(zserver.url + "/metrics").text
+        return tuple(_metric(m1, k) - _metric(m0, k) for k in (received, published))
+
+    wait_for(lambda: counted() == (150, 150), timeout=10.0, what="the counters")
     pub.undeclare()
 
 

@@ -9,7 +9,6 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
-from starlette.routing import Route
 
 from service.errors import (
     BackloggedError,
@@ -107,12 +106,21 @@ async def post_samples(session_id: str, request: Request) -> JSONResponse:
     """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
     ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied.
 
-    The body is parsed and validated in one pass by pydantic-core (the hot path: FastAPI's
-    own body machinery costs more than an EKF step); errors are the same as elsewhere.
+    Requests reach :func:`apply_samples` through :mod:`service.fastpath` (this route is what
+    the OpenAPI document describes; the answers and errors are the same either way).
     """
-    store: SessionStore = request.app.state.store
+    return JSONResponse(await apply_samples(request.app.state.store, session_id,
+                                            await request.body()))
+
+
+async def apply_samples(store: SessionStore, session_id: str, raw: bytes) -> dict:
+    """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
+
+    The body is parsed and validated in one pass by pydantic-core (the hot path: FastAPI's
+    own body machinery costs more than an EKF step).
+    """
     try:
-        body = _SAMPLES.validate_json(await request.body())
+        body = _SAMPLES.validate_json(raw)
     except ValidationError as exc:
         raise from_validation(exc.errors()) from None
     samples = body.samples if isinstance(body, SampleBatch) else [body]
@@ -121,18 +129,5 @@ async def post_samples(session_id: str, request: Request) -> JSONResponse:
     job = store.submit(store.get(session_id), U, Y, "http")
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
     if isinstance(body, SampleBatch):
-        return JSONResponse({"estimates": [estimate_dict(e) for e in estimates]})
-    return JSONResponse(estimate_dict(estimates[0]))
-
-
-async def _post_samples_bare(request: Request) -> JSONResponse:
-    return await post_samples(request.path_params["session_id"], request)
-
-
-# The hot path as a bare Starlette route, matched before the FastAPI route above (which stays
-# in the OpenAPI document): without FastAPI's per-request machinery (dependency solving, two
-# exit stacks) the meta_filter's HTTP throughput rose by 31 % (a same-run A/B with wrk,
-# 64 sessions, under load: 1514 -> 1989 samples/s). The endpoint, its errors and their
-# handlers are the same.
-router.routes.insert(0, Route("/sessions/{session_id}/samples", _post_samples_bare,
-                              methods=["POST"], include_in_schema=False))
+        return {"estimates": [estimate_dict(e) for e in estimates]}
+    return estimate_dict(estimates[0])

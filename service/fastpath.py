@@ -1,0 +1,83 @@
+"""The hot path, ``POST /sessions/{id}/samples``, answered at the ASGI level.
+
+A client streaming one sample a request spends most of the service's time in the web
+framework, not in the filter: the route's own work (parse, queue, answer) is a fraction of
+what FastAPI and Starlette do around it (exception middleware, exit stacks, two routers'
+matching, a ``Request`` and a ``Response`` object). This middleware sits inside the app's
+outer middleware (server errors, body limits) and answers that one endpoint itself with
+:func:`service.routers.sessions.apply_samples`, the function the FastAPI route calls too, so
+the answers, the errors (``{"error", "detail"}`` with their status, counted in
+``evap_errors_total``) and the OpenAPI document (the FastAPI route's) are the same. Every
+other request goes on to the app.
+"""
+
+from __future__ import annotations
+
+import json
+
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.errors import EvapError, error_body
+from service.routers.sessions import apply_samples
+
+_PREFIX, _SUFFIX = "/sessions/", "/samples"
+_HEADERS = [(b"content-type", b"application/json")]
+
+
+def _session_id(scope: Scope) -> str | None:
+    """The id of a ``POST /sessions/{id}/samples`` request (the path as routing sees it),
+    else None."""
+    if scope["type"] != "http" or scope["method"] != "POST":
+        return None
+    path: str = scope["path"]
+    root = scope.get("root_path", "")
+    if root and path.startswith(root):
+        path = path[len(root):]
+    if not (path.startswith(_PREFIX) and path.endswith(_SUFFIX)):
+        return None
+    sid = path[len(_PREFIX):-len(_SUFFIX)]
+    return sid if sid and "/" not in sid else None
+
+
+async def _body(receive: Receive) -> bytes | None:
+    """The whole request body, or None if the client went away first."""
+    chunks = []
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return None
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+
+async def _answer(send: Send, status: int, payload: dict) -> None:
+    body = json.dumps(payload, ensure_ascii=False, allow_nan=False,
+                      separators=(",", ":")).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [*_HEADERS, (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class SamplesFastPath:
+    """ASGI middleware: ``POST /sessions/{id}/samples`` here, everything else to ``app``."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        sid = _session_id(scope)
+        store = getattr(scope["app"].state, "store", None) if sid is not None else None
+        if store is None:  # not this endpoint, or the app has not started: the app answers
+            await self.app(scope, receive, send)
+            return
+        raw = await _body(receive)
+        if raw is None:
+            return
+        try:
+            payload = await apply_samples(store, sid, raw)
+        except EvapError as exc:
+            store.metrics.errors.labels(kind=exc.kind, transport="http").inc()
+            await _answer(send, exc.status, error_body(exc.kind, exc.detail))
+            return
+        await _answer(send, 200, payload)
