@@ -153,6 +153,26 @@ def test_bad_sample_is_rejected_and_changes_nothing(model_path, streams, u, y):
     np.testing.assert_allclose(f.step(w[10, :2], w[10, 2:]).x_hat, ref.x_hat, atol=1e-6)
 
 
+def test_a_lone_stream_keeps_its_window_while_the_cache_grows(model_path, streams):
+    """One stream steps alone (the one-stream path, its inputs preallocated) while other
+    streams open and the shared cache is reallocated twice (8 -> 16 -> 32 slots)."""
+    engine = MetaFilterEngine(model_path)
+    n_ctx, w = engine.n_ctx, streams[0]
+    win = windows(len(w), n_ctx, engine.anchor)
+    f, others = MetaFilter(engine), []
+    for k in range(len(w)):
+        if k in (40, 90):  # open streams until the cache has to grow
+            slots = engine.n_slots
+            while engine.n_slots == slots:
+                others.append(engine.open())
+        est = f.step(w[k, :2], w[k, 2:])
+        idx, gap_at = win[k]
+        ref_mean, ref_std = engine.forward(w[None, idx], gap_at)
+        np.testing.assert_allclose(est.x_hat, ref_mean[0, -1], atol=1e-5, rtol=0)
+        np.testing.assert_allclose(est.x_std, ref_std[0, -1], atol=1e-5, rtol=1e-5)
+    assert engine.n_slots == 32
+
+
 def test_capacity_is_bounded_and_slots_are_reused(model_path):
     engine = MetaFilterEngine(model_path, max_streams=3)
     s = [engine.open() for _ in range(3)]

@@ -119,6 +119,13 @@ class MetaFilterEngine:
             self.cache = self.model.new_cache(0)
         self._free: list[int] = []  # a heap: the lowest free slot first keeps streams packed
         self._grow(min(8, max_streams))
+        # A lone stream's inputs, written in place through numpy views: building four small
+        # tensors per step cost a twelfth of a one-stream step (the model call is ~150 ops).
+        self._lone_w = torch.zeros(1, 3)
+        self._lone_where = torch.zeros(3, dtype=torch.long)  # slot, pos, after_gap
+        self._lone_w_np, self._lone_where_np = self._lone_w.numpy(), self._lone_where.numpy()
+        where = [self._lone_where[i:i + 1] for i in range(3 if self.anchor else 2)]
+        self._lone_args = (self._lone_w, self.cache, *where)
 
     @property
     def n_open(self) -> int:
@@ -134,6 +141,8 @@ class MetaFilterEngine:
         with torch.inference_mode():
             extra = self.model.new_cache(capacity - self._capacity)
             self.cache = torch.cat([self.cache, extra], dim=self._slot_dim)
+        if hasattr(self, "_lone_args"):
+            self._lone_args = (self._lone_args[0], self.cache, *self._lone_args[2:])
         for slot in range(self._capacity, capacity):
             heapq.heappush(self._free, slot)
         self._capacity = capacity
@@ -228,17 +237,23 @@ class MetaFilterEngine:
                 (refill if s.pos == self.n_ctx else extend).append(i)
         extend.sort(key=lambda i: streams[i].slot)  # consecutive slots: one view of the cache
         with torch.inference_mode():
-            if extend:
+            if len(extend) == 1:
+                s = streams[extend[0]]
+                self._lone_w_np[0] = tokens[extend[0]]
+                self._lone_where_np[:] = (s.slot, s.pos, s.gapped)
+                mean, std = self._lone.step(*self._lone_args)
+                self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
+            elif extend:
                 # One conversion for slot, position and gap flag (a step is ~150 small
                 # operations, so each conversion saved shows).
                 where = torch.from_numpy(np.array([(streams[i].slot, streams[i].pos,
                                                     streams[i].gapped) for i in extend]))
                 w = torch.from_numpy(tokens[extend].astype(np.float32))
-                model = self._lone if len(extend) == 1 else self.model
                 if self.anchor:
-                    mean, std = model.step(w, self.cache, where[:, 0], where[:, 1], where[:, 2])
+                    mean, std = self.model.step(w, self.cache, where[:, 0], where[:, 1],
+                                                where[:, 2])
                 else:
-                    mean, std = model.step(w, self.cache, where[:, 0], where[:, 1])
+                    mean, std = self.model.step(w, self.cache, where[:, 0], where[:, 1])
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             if refill:
                 # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
@@ -259,7 +274,9 @@ class MetaFilterEngine:
         # numpy, not torch, for these few numbers: a torch op's dispatch costs more than the
         # arithmetic, and a one-stream step is mostly such overhead.
         mean, std = mean.numpy().astype(np.float64), std.numpy().astype(np.float64)
-        ok = np.isfinite(mean).all(axis=1) & np.isfinite(std).all(axis=1)
+        # One test per row: a sum of float32 values cannot overflow in float64, so it is
+        # finite exactly when every value is.
+        ok = np.isfinite(mean.sum(axis=1) + std.sum(axis=1)).tolist()
         for j, i in enumerate(rows):
             s = streams[i]
             if not ok[j]:
