@@ -119,8 +119,8 @@ class MetaFilterEngine:
             self.cache = self.model.new_cache(0)
         self._free: list[int] = []  # a heap: the lowest free slot first keeps streams packed
         self._grow(min(8, max_streams))
-        # A lone stream's inputs, written in place through numpy views: building four small
-        # tensors per step cost a twelfth of a one-stream step (the model call is ~150 ops).
+        # A lone stream's inputs, written in place through numpy views: building its four
+        # small tensors anew took about 20 us of a ~350 us one-stream step (profiled here).
         self._lone_w = torch.zeros(1, 3)
         self._lone_where = torch.zeros(3, dtype=torch.long)  # slot, pos, after_gap
         self._lone_w_np, self._lone_where_np = self._lone_w.numpy(), self._lone_where.numpy()
