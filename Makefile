@@ -2,7 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PORT ?= 8000
 
-.PHONY: test run lint report reference clean
+.PHONY: test run lint report reference reference-rest clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -27,7 +27,9 @@ clean:
 # 1000003), one per input kind (SPEC 1.4), the evaluation of every backend on each, the
 # 2000-sample streams and the latency bench. `make reference` adds the class's Bayes filter
 # (particle filter over the class prior, 20k particles) on the first 10 instances of each
-# kind: slow (about 20 ms a step).
+# kind: slow (about 20 ms a step). `make reference-rest KIND=operating` runs it on the rest
+# of one kind's set (ref_<kind>_rest; report_kinds merges the two: the filter is seeded
+# per instance, so the parts equal one run over the whole set).
 RUNS ?= runs
 MODEL ?= models/meta_filter.pt
 KINDS := prbs operating slow_prbs steps sines
@@ -52,3 +54,8 @@ reference: $(VENV)/.installed
 	$(foreach k,$(KINDS),$(PY) -m training.dataset $(SET_$(k)) --out $(RUNS)/test_$(k).npz \
 		--quiet && $(PY) -m training.evaluate --test-set $(RUNS)/test_$(k).npz \
 		--out $(RUNS)/ref_$(k) --backends class_pf --instances 0:10 --quiet --no-figures &&) true
+
+reference-rest: $(VENV)/.installed
+	$(PY) -m training.dataset $(SET_$(KIND)) --out $(RUNS)/test_$(KIND).npz --quiet
+	$(PY) -m training.evaluate --test-set $(RUNS)/test_$(KIND).npz --out $(RUNS)/ref_$(KIND)_rest \
+		--backends class_pf --instances 10: --quiet --no-figures

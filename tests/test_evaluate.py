@@ -273,3 +273,31 @@ def test_meta_filter_streams_are_released(tiny, meta_model, tmp_path):
            for k, v in data.items()}
     run = ev.run_backend("meta_filter", lambda p: meta.MetaFilter(engine), six, progress=False)
     assert engine.n_open == 0 and not run.failed and np.isfinite(run.x_hat).all()
+
+
+def test_reference_parts_merge_into_the_run_over_all_their_instances(tmp_path):
+    """``report_kinds``: class_pf run on instances 0..0 and 1..2 apart (``ref_<kind>`` and
+    ``ref_<kind>_rest``) gives the row of one run over 0..2 (each instance is seeded alike);
+    the other backends are recomputed on the same instances."""
+    from training.report_kinds import kind_table
+
+    path = make_set(tmp_path / "s.npz", 3, 60, seed=21)
+    data = load_experiments(path)
+    runs = tmp_path / "runs"
+    kw = dict(figures=False, progress=False)
+    ev.evaluate(path, runs / "eval_k", ["ekf_nominal"], **kw)
+    kw["pf_particles"] = 300
+    ev.evaluate(path, runs / "ref_k", ["class_pf"], instances="0:1", **kw)
+    ev.evaluate(path, runs / "ref_k_rest", ["class_pf"], instances="1:3", **kw)
+    ev.evaluate(path, tmp_path / "whole", ["class_pf"], instances="0:3", **kw)
+    whole = json.loads((tmp_path / "whole" / "metrics.json").read_text())["backends"]
+    rows = [r for r in kind_table(runs / "eval_k").splitlines() if "(instances" in r]
+    assert [r.split("|")[1].strip() for r in rows] == ["`class_pf` (instances 0..2)"]
+    x2, p2 = whole["class_pf"]["rmse"]["x"]
+    assert rows[0].split("|")[2].strip() == f"{x2:.3g} / {p2:.3g}"
+    # with only the first part, the EKF is recomputed on instance 0 alone
+    (runs / "ref_k_rest" / "metrics.json").unlink()
+    rows = [r for r in kind_table(runs / "eval_k").splitlines() if "(instances 0..0)" in r]
+    est = np.load(runs / "eval_k" / "estimates.npz")["ekf_nominal"][:1]
+    want = np.sqrt(np.mean((data["x"][:1] - est) ** 2, axis=(0, 1)))
+    assert rows[1].split("|")[2].strip() == f"{want[0]:.3g} / {want[1]:.3g}"

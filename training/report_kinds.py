@@ -5,8 +5,10 @@
 Each DIR is a ``training.evaluate`` output; the table of a kind lists every backend's RMSE
 (all samples, k < 200, k >= 200), 95 % coverage and unphysical estimates, and the
 measurement alone as the P2 estimate (``y alone``). Where ``make reference`` wrote
-``ref_<kind>`` beside ``eval_<kind>``, the class particle filter follows, with every
-backend of the evaluation recomputed on the same subset of instances beside it.
+``ref_<kind>`` beside ``eval_<kind>`` (and any ``ref_<kind>_<part>``: more instances of the
+same set, run apart; the filter is seeded per instance, so parts equal one run), the class
+particle filter follows, with every backend of the evaluation recomputed on the same
+instances beside it.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from training.evaluate import Run, backend_metrics
 from training.io import load_experiments
 from training.report import _f, _pair
 
@@ -33,6 +36,41 @@ def _rows(metrics: dict, suffix: str = "") -> list[str]:
     return rows
 
 
+def _reference(eval_dir: Path, kind: str):
+    """The class particle filter's runs beside ``eval_dir``: ``ref_<kind>`` and any
+    ``ref_<kind>_<part>`` (e.g. the rest of the set, run apart), merged by instance.
+    Returns (instances (sorted), x_hat, x_std) or None when there is none."""
+    parts = sorted(d for d in eval_dir.parent.glob(f"ref_{kind}*")
+                   if (d / "metrics.json").exists()
+                   and (d.name == f"ref_{kind}" or d.name.startswith(f"ref_{kind}_"))
+                   and json.loads((d / "metrics.json").read_text())["test_set"]
+                   == json.loads((eval_dir / "metrics.json").read_text())["test_set"])
+    idx, x_hat, x_std = [], [], []
+    for d in parts:
+        r0, r1 = json.loads((d / "metrics.json").read_text())["instances"]
+        est = np.load(d / "estimates.npz")
+        idx.append(np.arange(r0, r1))
+        x_hat.append(est["class_pf"])
+        x_std.append(est["class_pf_std"])
+    if not idx:
+        return None
+    idx, x_hat, x_std = np.concatenate(idx), np.concatenate(x_hat), np.concatenate(x_std)
+    if len(np.unique(idx)) != len(idx):
+        raise ValueError(f"the class_pf runs of {kind} overlap: {[d.name for d in parts]}")
+    order = np.argsort(idx)
+    return idx[order], x_hat[order], x_std[order]
+
+
+def _label(idx: np.ndarray) -> str:
+    runs, start = [], idx[0]
+    for a, b in zip(idx[:-1], idx[1:], strict=True):
+        if b != a + 1:
+            runs.append((start, a))
+            start = b
+    runs.append((start, idx[-1]))
+    return ", ".join(f"{a}..{b}" for a, b in runs)
+
+
 def kind_table(eval_dir: Path) -> str:
     metrics = json.loads((eval_dir / "metrics.json").read_text())
     data = load_experiments(metrics["test_set"])
@@ -43,17 +81,24 @@ def kind_table(eval_dir: Path) -> str:
              "| " + " | ".join(HEAD) + " |", "|" + "---|" * len(HEAD)]
     lines += _rows(metrics)
     lines.append(f"| y alone (P2) | - / {_f(y_rmse)} | | | | |")
-    ref = eval_dir.parent / f"ref_{kind}"
-    if (ref / "metrics.json").exists():
-        rm = json.loads((ref / "metrics.json").read_text())
-        r0, r1 = rm["instances"]
-        lines += _rows(rm, f" (instances {r0}..{r1 - 1})")
+    ref = _reference(eval_dir, kind)
+    if ref is not None:
+        idx, pf_x, pf_std = ref
+        if idx.min() < i0 or idx.max() >= i1:
+            raise ValueError(f"class_pf of {kind} ran on instances outside {eval_dir}'s")
+        # Every row on the instances the particle filter ran on, by the evaluation's own
+        # metric code (the estimates are what training.evaluate wrote).
+        sub = {t: data[t][idx] for t in ("u", "x", "x_noiseless")}
         est = np.load(eval_dir / "estimates.npz")
-        for name in metrics["backends"]:
-            x_hat = est[name][r0 - i0:r1 - i0]
-            rmse = np.sqrt(np.mean((data["x"][r0:r1] - x_hat) ** 2, axis=(0, 1)))
-            lines.append(f"| `{name}` (instances {r0}..{r1 - 1}) | "
-                         f"{_f(rmse[0])} / {_f(rmse[1])} | | | | |")
+        runs = {"class_pf": (pf_x, pf_std)}
+        runs |= {name: (est[name][idx - i0], est[f"{name}_std"][idx - i0]
+                        if f"{name}_std" in est else None) for name in metrics["backends"]}
+        ms = np.zeros(pf_x.shape[:2])
+        if len(idx) == i1 - i0:  # every instance: the rows above are the same set
+            runs = {"class_pf": runs["class_pf"]}
+        sub_metrics = {"backends": {name: backend_metrics(sub, Run(x, s, ms, []))
+                                    for name, (x, s) in runs.items()}}
+        lines += _rows(sub_metrics, f" (instances {_label(idx)})")
     return "\n".join(lines) + "\n"
 
 
