@@ -6,14 +6,20 @@ describes), are fed the same requests; statuses, bodies and error counters must 
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
-from starlette.testclient import TestClient
+from starlette.exceptions import StarletteDeprecationWarning
 
 from service.app import create_app
 from service.fastpath import SamplesFastPath, _session_id
 from service.settings import Settings
 from tests.conftest import MISSING_MODEL
 from tests.test_service_rest import BAD_SAMPLES, GOOD, HUGE_U
+
+with warnings.catch_warnings():  # it asks for httpx2, which this project does not install
+    warnings.simplefilter("ignore", StarletteDeprecationWarning)
+    from starlette.testclient import TestClient
 
 
 def _client(fast: bool) -> TestClient:
