@@ -32,12 +32,15 @@ clean:
 # per instance, so the parts equal one run over the whole set).
 RUNS ?= runs
 MODEL ?= models/meta_filter.pt
-KINDS := prbs operating slow_prbs steps sines
+# operating_seed7: a second operating set (the first has twice the class's share of plants
+# whose X2 settles above 55, 9 of 50), to show how much one set of 50 plants decides
+KINDS := prbs operating slow_prbs steps sines operating_seed7
 SET_prbs := --inputs prbs --n 100 --T 500 --seed 1
 SET_operating := --inputs operating --n 50 --T 1000 --seed 3
 SET_slow_prbs := --inputs slow_prbs --n 50 --T 500 --seed 4
 SET_steps := --inputs steps --n 50 --T 500 --seed 5
 SET_sines := --inputs sines --n 50 --T 1000 --seed 6
+SET_operating_seed7 := --inputs operating --n 50 --T 1000 --seed 7
 report: $(VENV)/.installed
 	$(foreach k,$(KINDS),$(PY) -m training.dataset $(SET_$(k)) --out $(RUNS)/test_$(k).npz \
 		--quiet && $(PY) -m training.evaluate --test-set $(RUNS)/test_$(k).npz \
