@@ -23,7 +23,7 @@ from service.fastpath import SamplesFastPath
 from service.metrics import Metrics
 from service.routers import dashboard, events, health, sessions
 from service.sessions import SessionStore
-from service.settings import Settings
+from service.settings import Settings, otel_from_env
 from service.zenoh_bridge import ZenohBridge
 
 log = logging.getLogger("evap.app")
@@ -69,7 +69,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await store.close()
             await asyncio.to_thread(backends.shutdown)
 
-    app = FastAPI(title="evap-metafilter", lifespan=lifespan,
+    # FastAPI looks for a configured OpenTelemetry provider on every request unless told not
+    # to: an environment lookup each time, 18 % of the event loop's samples in a py-spy
+    # profile under HTTP load (idle machine; a wrk A/B after it was within the noise).
+    otel = settings.otel if settings is not None else otel_from_env()
+    telemetry = None if otel else {"tracing": False, "metrics": False, "logs": False}
+    app = FastAPI(title="evap-metafilter", lifespan=lifespan, telemetry=telemetry,
                   description="In-context state estimation for the evaporation-process class: "
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
     install_handlers(app)

@@ -7,16 +7,24 @@ environment it was started with. Defaults touch loopback only: Zenoh in peer mod
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, TypeAdapter, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 # The shipped model, found next to the package (not relative to the working directory).
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "meta_filter.pt"
 
 BackendName = Literal["meta_filter", "ekf", "ekf_augmented"]
+
+
+def otel_from_env() -> bool:
+    """``EVAP_OTEL`` read alone, as the field parses it: the app is built at import, before
+    the other settings are read (in its lifespan)."""
+    raw = os.environ.get("EVAP_OTEL")
+    return False if raw is None else TypeAdapter(bool).validate_python(raw)
 
 
 def split_endpoints(value: str) -> list[str]:
@@ -51,6 +59,10 @@ class Settings(BaseSettings):
     zenoh_queue: int = Field(65536, ge=1, description="pending Zenoh publications at most")
     # At least max_batch_samples: one POSTed batch of an inline (EKF) session is committed
     # at once, before any reader gets a turn, and a reader that keeps up must lose none of it.
+    otel: bool = Field(
+        False, description="FastAPI's OpenTelemetry spans, metrics and logs, for a process that "
+        "configures an OpenTelemetry provider (read when the app is built); off: the service's "
+        "Prometheus /metrics only, and no per-request check for a provider")
     events_queue: int = Field(
         1024, ge=1, description="/sessions/{id}/events: events queued per reader at most")
     max_event_readers: int = Field(256, ge=1, description="open event streams at most")

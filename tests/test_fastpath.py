@@ -76,3 +76,26 @@ def test_fast_path_answers_as_the_fastapi_route():
 def test_only_the_samples_endpoint_takes_the_fast_path(method, path, root, sid):
     scope = {"type": "http", "method": method, "path": path, "root_path": root}
     assert _session_id(scope) == sid
+
+
+@pytest.mark.parametrize(("raw", "want"), [(None, False), ("true", True), ("1", True),
+                                           ("off", False), ("0", False)])
+def test_otel_is_off_unless_asked_for(monkeypatch, raw, want):
+    from service.settings import otel_from_env
+
+    if raw is None:
+        monkeypatch.delenv("EVAP_OTEL", raising=False)
+    else:
+        monkeypatch.setenv("EVAP_OTEL", raw)
+    assert otel_from_env() is want
+    assert Settings().otel is want  # the same value as the settings field reads
+
+
+def test_otel_setting_that_is_not_a_boolean_is_refused(monkeypatch):
+    from pydantic import ValidationError
+
+    from service.settings import otel_from_env
+
+    monkeypatch.setenv("EVAP_OTEL", "maybe")
+    with pytest.raises(ValidationError):
+        otel_from_env()
