@@ -36,27 +36,29 @@ def _rows(metrics: dict, suffix: str = "") -> list[str]:
     return rows
 
 
-def _reference(eval_dir: Path, kind: str):
-    """The class particle filter's runs beside ``eval_dir``: ``ref_<kind>`` and any
-    ``ref_<kind>_<part>`` (e.g. the rest of the set, run apart), merged by instance.
+def _reference(eval_dir: Path, kind: str, test_set: str):
+    """The class particle filter's runs on ``test_set`` beside ``eval_dir``: ``ref_<kind>``
+    and any ``ref_<kind>_<part>`` (e.g. the rest of the set, run apart), merged by instance.
     Returns (instances (sorted), x_hat, x_std) or None when there is none."""
-    parts = sorted(d for d in eval_dir.parent.glob(f"ref_{kind}*")
-                   if (d / "metrics.json").exists()
-                   and (d.name == f"ref_{kind}" or d.name.startswith(f"ref_{kind}_"))
-                   and json.loads((d / "metrics.json").read_text())["test_set"]
-                   == json.loads((eval_dir / "metrics.json").read_text())["test_set"])
-    idx, x_hat, x_std = [], [], []
-    for d in parts:
-        r0, r1 = json.loads((d / "metrics.json").read_text())["instances"]
+    idx, x_hat, x_std, names = [], [], [], []
+    for d in sorted(eval_dir.parent.glob(f"ref_{kind}*")):
+        if not (d / "metrics.json").exists() or not (
+                d.name == f"ref_{kind}" or d.name.startswith(f"ref_{kind}_")):
+            continue
+        rm = json.loads((d / "metrics.json").read_text())
+        if rm["test_set"] != test_set:  # e.g. ref_operating_seed7 beside ref_operating
+            continue
+        r0, r1 = rm["instances"]
         est = np.load(d / "estimates.npz")
         idx.append(np.arange(r0, r1))
         x_hat.append(est["class_pf"])
         x_std.append(est["class_pf_std"])
+        names.append(d.name)
     if not idx:
         return None
     idx, x_hat, x_std = np.concatenate(idx), np.concatenate(x_hat), np.concatenate(x_std)
     if len(np.unique(idx)) != len(idx):
-        raise ValueError(f"the class_pf runs of {kind} overlap: {[d.name for d in parts]}")
+        raise ValueError(f"the class_pf runs of {kind} overlap: {names}")
     order = np.argsort(idx)
     return idx[order], x_hat[order], x_std[order]
 
@@ -81,7 +83,7 @@ def kind_table(eval_dir: Path) -> str:
              "| " + " | ".join(HEAD) + " |", "|" + "---|" * len(HEAD)]
     lines += _rows(metrics)
     lines.append(f"| y alone (P2) | - / {_f(y_rmse)} | | | | |")
-    ref = _reference(eval_dir, kind)
+    ref = _reference(eval_dir, kind, metrics["test_set"])
     if ref is not None:
         idx, pf_x, pf_std = ref
         if idx.min() < i0 or idx.max() >= i1:

@@ -124,8 +124,8 @@ class MetaFilterEngine:
         self._lone_w = torch.zeros(1, 3)
         self._lone_where = torch.zeros(3, dtype=torch.long)  # slot, pos, after_gap
         self._lone_w_np, self._lone_where_np = self._lone_w.numpy(), self._lone_where.numpy()
-        where = [self._lone_where[i:i + 1] for i in range(3 if self.anchor else 2)]
-        self._lone_args = (self._lone_w, self.cache, *where)
+        self._lone_where_args = [self._lone_where[i:i + 1]
+                                 for i in range(3 if self.anchor else 2)]
 
     @property
     def n_open(self) -> int:
@@ -141,8 +141,6 @@ class MetaFilterEngine:
         with torch.inference_mode():
             extra = self.model.new_cache(capacity - self._capacity)
             self.cache = torch.cat([self.cache, extra], dim=self._slot_dim)
-        if hasattr(self, "_lone_args"):
-            self._lone_args = (self._lone_args[0], self.cache, *self._lone_args[2:])
         for slot in range(self._capacity, capacity):
             heapq.heappush(self._free, slot)
         self._capacity = capacity
@@ -241,7 +239,7 @@ class MetaFilterEngine:
                 s = streams[extend[0]]
                 self._lone_w_np[0] = tokens[extend[0]]
                 self._lone_where_np[:] = (s.slot, s.pos, s.gapped)
-                mean, std = self._lone.step(*self._lone_args)
+                mean, std = self._lone.step(self._lone_w, self.cache, *self._lone_where_args)
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             elif extend:
                 # One conversion for slot, position and gap flag (a step is ~150 small
