@@ -151,7 +151,8 @@ class MetaBackend(Backend):
         self._capacity_error = meta.CapacityError
         self.engine = meta.MetaFilterEngine(self._settings.model,
                                             max_streams=self._settings.max_sessions,
-                                            threads=self._settings.threads)
+                                            threads=self._settings.threads,
+                                            kv_bf16=self._settings.kv_cache == "bfloat16")
         self.n_ctx = int(self.engine.n_ctx)
         self.input_support = read_input_support(self.engine.meta)
 

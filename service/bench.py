@@ -15,7 +15,10 @@ stream every ``n_ctx - anchor - keep + 1`` samples), and, apart, the same for st
 windows (of different lengths too) have room for every tick (``..._no_rebuild``). Beside it,
 the attention floor (``attention_floor_us``): ``scaled_dot_product_attention`` alone for one
 query per stream over a contiguous cache as long as the streams' mean window, every layer.
-``--compare-model`` times the batched step of another model file in the same run (e.g. one
+``kv_cache_bf16``: the same model with its KV cache in bfloat16 (``EVAP_KV_CACHE``): how far
+its estimates are from the float32 cache's (which equal ``forward``) over the experiment,
+and the batched step of both caches taking turns tick by tick (a ratio under the same
+conditions). ``--compare-model`` times the batched step of another model file in the same run (e.g. one
 exported before the strided cache layout), for a ratio measured under the same conditions.
 
 The experiment is ``--instance`` of ``--test-set`` (SPEC 4 file; it must have at least
@@ -98,9 +101,9 @@ def batched_cost(engine, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dic
     return out
 
 
-def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
-    """Restore one stream per length (each from its own offset of ``tokens``), then time
-    ``ticks`` calls of ``step_many`` on all of them: the calls' us, the mean window."""
+def _restored(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
+    """One stream per length, each restored from its own offset of ``tokens``, and where
+    each one's next samples start in ``tokens``."""
     offsets = np.arange(len(lengths)) % 97
     if int((offsets + lengths).max()) + ticks > len(tokens):
         raise SystemExit(f"the batched bench needs {int((offsets + lengths).max()) + ticks} "
@@ -108,7 +111,13 @@ def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
     streams = [engine.open() for _ in lengths]
     for i, s in enumerate(streams):
         engine.restore([s], tokens[None, offsets[i]:offsets[i] + lengths[i]])
-    start = offsets + lengths
+    return streams, offsets + lengths
+
+
+def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
+    """Restore one stream per length, then time ``ticks`` calls of ``step_many`` on all of
+    them: the calls' us, the mean window."""
+    streams, start = _restored(engine, tokens, lengths, ticks)
     mean_window = float(np.mean([s.pos for s in streams]))
     calls = np.empty(ticks)
     for t in range(ticks):
@@ -119,6 +128,50 @@ def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
     for s in streams:
         engine.close(s)
     return calls, mean_window
+
+
+def kv_cache_ab(engines: dict, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dict:
+    """The batched step of each engine (e.g. a float32 and a bfloat16 cache of one model)
+    on the same streams (the mixed phases of ``batched_cost``, rebuilds included), the
+    engines taking turns tick by tick: a ratio measured under the same conditions."""
+    tokens = np.concatenate([u, y], axis=1)
+    first = next(iter(engines.values()))
+    period = first.n_ctx - first.anchor - first.keep + 1
+    out = {}
+    for B in sizes:
+        ticks = max(50, 1000 // B)
+        lengths = first.n_ctx + 1 + (np.arange(B) * 53) % period
+        runs = {name: _restored(e, tokens, lengths, ticks) for name, e in engines.items()}
+        spent = dict.fromkeys(engines, 0)
+        for t in range(ticks):
+            for name, e in engines.items():
+                streams, start = runs[name]
+                w = tokens[start + t]
+                t0 = time.perf_counter_ns()
+                e.step_many(streams, w[:, :2], w[:, 2:])
+                spent[name] += time.perf_counter_ns() - t0
+        for name, e in engines.items():
+            for s in runs[name][0]:
+                e.close(s)
+        out[str(B)] = {f"{name}_us_per_session_step": spent[name] * 1e-3 / (B * ticks)
+                       for name in engines}
+    return out
+
+
+def kv_cache_agreement(exact, other, u: np.ndarray, y: np.ndarray) -> dict:
+    """Largest and mean |difference| of ``other``'s estimates from ``exact``'s (which equal
+    ``forward`` on the window), one stream of the whole experiment, rebuilds included."""
+    a, b = MetaFilter(exact), MetaFilter(other)
+    d_mean, d_std = [], []
+    for k in range(len(u)):
+        ea, eb = a.step(u[k], y[k]), b.step(u[k], y[k])
+        d_mean.append(np.abs(ea.x_hat - eb.x_hat))
+        d_std.append(np.abs(ea.x_std - eb.x_std))
+    a.close()
+    b.close()
+    d_mean, d_std = np.array(d_mean), np.array(d_std)
+    return {"x_hat_max_abs": d_mean.max(0).tolist(), "x_hat_mean_abs": d_mean.mean(0).tolist(),
+            "x_std_max_abs": d_std.max(0).tolist(), "samples": len(u)}
 
 
 def batched_report(engine, model: str, exp: dict) -> dict:
@@ -185,6 +238,15 @@ def main() -> None:
         out["streaming_speedup_mean"] = (results["meta_filter_full_window"]["mean"]
                                          / results["meta_filter"]["mean"])
     out["batched_step"] = batched_report(engine, args.model, exp)
+    try:
+        bf16 = load_meta_filter(Path(args.model), max_streams=max(BATCH_SIZES) + 1,
+                                kv_bf16=True)
+    except ValueError as exc:  # a file exported before the bfloat16 cache
+        out["kv_cache_bf16"] = {"error": str(exc)}
+    else:
+        out["kv_cache_bf16"] = {
+            "agreement_with_float32": kv_cache_agreement(engine, bf16, exp["u"], exp["y"]),
+            "ab": kv_cache_ab({"float32": engine, "bfloat16": bf16}, exp["u"], exp["y"])}
     if args.compare_model:
         other = load_meta_filter(Path(args.compare_model), max_streams=max(BATCH_SIZES))
         out["batched_step_compared"] = batched_report(other, args.compare_model, exp)

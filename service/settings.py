@@ -56,6 +56,10 @@ class Settings(BaseSettings):
     )
     max_microbatch: int = Field(256, ge=1, description="meta_filter: sessions in one call at most")
     threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's)")
+    kv_cache: Literal["float32", "bfloat16"] = Field(
+        "float32", description="meta_filter: dtype of the KV cache. bfloat16 halves the bytes "
+        "a step reads (faster batched steps); estimates then differ from the model's forward "
+        "by that rounding, float32 keeps them equal to it (to 1e-5)")
     zenoh_queue: int = Field(65536, ge=1, description="pending Zenoh publications at most")
     # At least max_batch_samples: one POSTed batch of an inline (EKF) session is committed
     # at once, before any reader gets a turn, and a reader that keeps up must lose none of it.
@@ -67,7 +71,7 @@ class Settings(BaseSettings):
         1024, ge=1, description="/sessions/{id}/events: events queued per reader at most")
     max_event_readers: int = Field(256, ge=1, description="open event streams at most")
 
-    @field_validator("zenoh_mode", mode="before")
+    @field_validator("zenoh_mode", "kv_cache", mode="before")
     @classmethod
     def _lower(cls, v: object) -> object:
         return v.lower() if isinstance(v, str) else v

@@ -170,3 +170,33 @@ def test_reexport_keeps_the_weights_config_and_summary(tmp_path):
     for x, y in zip(MetaFilterEngine(src).forward(w), MetaFilterEngine(tmp_path / "b.pt")
                     .forward(w), strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_a_run_grown_from_a_shallower_checkpoint_starts_as_its_function(tmp_path):
+    """``--init-from``: 2 trained layers into a 3-layer model, the third the identity; the
+    grown run then trains from there."""
+    train(tiny(tmp_path, iters=20, val_every=20))
+    src_ckpt = tmp_path / "run" / "ckpt.pt"
+    ck = torch.load(src_ckpt, weights_only=True)
+    src = MetaFilter(ModelConfig(**ck["model_cfg"]))
+    src.load_state_dict(ck["ema"])
+    from training.train import grow_from
+
+    cfg3 = dataclasses.replace(ModelConfig(**ck["model_cfg"]), n_layer=3)
+    grown = MetaFilter(cfg3)
+    new = grow_from(grown, ck["ema"])
+    assert new and all(n.startswith("blocks.2.") for n in new)
+    w = torch.from_numpy(np.random.default_rng(1).normal(
+        [191.7, 215.9, 47.5], [20, 20, 15], size=(3, 40, 3))).float()
+    src.eval(), grown.eval()
+    with torch.no_grad():
+        for a, b in zip(src(w), grown(w), strict=True):
+            torch.testing.assert_close(b, a, atol=1e-6, rtol=0)
+    # a width change is refused (only depth may grow)
+    with pytest.raises(ValueError, match="only depth"):
+        grow_from(MetaFilter(dataclasses.replace(cfg3, d_model=32)), ck["ema"])
+    # and the run itself: the grown run's model trains from there
+    summary = train(tiny(tmp_path, iters=20, val_every=20, n_layer=3, init_from=str(src_ckpt),
+                         out=str(tmp_path / "grown"), export=str(tmp_path / "g.pt")))
+    assert read_meta(tmp_path / "g.pt")["config"]["n_layer"] == 3
+    assert summary["history"][-1]["iter"] == 20

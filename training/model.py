@@ -118,7 +118,7 @@ class CausalSelfAttention(nn.Module):
         it lies.
         """
         B, C = x.shape
-        qkv = self.qkv(x)  # (B, 3C)
+        qkv = self.qkv(x).to(cache.dtype)  # (B, 3C); a no-op for a float32 cache
         q = qkv[:, :C].view(B, self.n_head, 1, self.d_head)  # (B, H, 1, dh)
         kv_new = qkv[:, C:].view(B, 2, self.n_head, self.d_head)
         if B == 1:  # a lone stream: write through a view, no index kernel
@@ -136,7 +136,7 @@ class CausalSelfAttention(nn.Module):
                 ys.append(F.scaled_dot_product_attention(q[r0:r1], kv[0], kv[1],
                                                          attn_mask=masks[i]))
             y = torch.cat(ys, dim=0)  # (B, H, 1, dh)
-        return self.proj(y.reshape(B, C))
+        return self.proj(y.reshape(B, C).to(x.dtype))
 
 
 class MLP(nn.Module):
@@ -316,14 +316,19 @@ class MetaFilter(nn.Module):
         return "layer,kv,slot,head,pos,dh"
 
     @torch.jit.export
-    def new_cache(self, n_slots: int) -> torch.Tensor:
+    def new_cache(self, n_slots: int, bf16: bool = False) -> torch.Tensor:
         """An empty KV cache for ``n_slots`` streams: (n_layer, 2, n_slots, H, n_ctx, dh).
 
         Each stream's keys (and values) of one layer and head are contiguous along the
         positions, and consecutive slots follow each other, so the streams of consecutive
-        slots are read by ``step`` as one strided view."""
+        slots are read by ``step`` as one strided view.
+
+        ``bf16``: keys and values kept in bfloat16 (half the bytes a step reads; the query
+        and the attention run in bfloat16, everything else in float32). Estimates then
+        differ from ``forward``'s by the rounding of the keys and values."""
+        dtype = torch.bfloat16 if bf16 else self.in_mean.dtype
         return torch.zeros(self.n_layer, 2, n_slots, self.n_head, self.n_ctx, self.d_head,
-                           dtype=self.in_mean.dtype, device=self.in_mean.device)
+                           dtype=dtype, device=self.in_mean.device)
 
     @torch.jit.export
     def prefill(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
@@ -337,7 +342,7 @@ class MetaFilter(nn.Module):
         T = z.shape[1]
         h, kv = self._encode(z, True, gap_at)
         for layer in range(self.n_layer):
-            cache[layer, :, :, :, :T].index_copy_(1, slots, kv[layer])
+            cache[layer, :, :, :, :T].index_copy_(1, slots, kv[layer].to(cache.dtype))
         x_hat, log_var = self._outputs(h, z)
         return x_hat, self._std(log_var)
 
@@ -404,7 +409,7 @@ class MetaFilter(nn.Module):
         h = self.wte(z) + self.wpe(pos)  # (B, d)
         if after_gap is not None:
             h = h + after_gap.to(h.dtype)[:, None] * self.wge
-        runs, masks, rows = self._layout(cache, slots, pos, h.dtype)
+        runs, masks, rows = self._layout(cache, slots, pos, cache.dtype)
         for layer, block in enumerate(self.blocks):
             h = block.step(h, cache[layer], slots, pos, rows, runs, masks)
         x_hat, log_var = self._outputs(h, z, True)

@@ -91,6 +91,9 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     out: str = "~/.cache/evap/run"  # checkpoints (outside the repo)
     resume: bool = False
+    # A checkpoint whose weights (its weight average) start this run, which may be deeper:
+    # blocks beyond the checkpoint's depth start as the identity (see ``grow_from``).
+    init_from: str = ""
     export: str = ""  # write the TorchScript model here at the end ("" = out/meta_filter.pt)
     max_minutes: float = 0.0  # > 0: stop after this wall time (then checkpoint and export)
     stop_at: int = 0  # > 0: stop at this iteration (split a run over sessions; --resume goes on)
@@ -319,6 +322,32 @@ def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, it: int, gen, hist
          "history": history}, indent=1))
 
 
+def grow_from(model: MetaFilter, state: dict) -> list[str]:
+    """Load a shallower (or equal) model's weights into ``model``: every tensor of the same
+    name and shape is copied; the blocks the source lacks keep their initialisation but with
+    zero output projections (attention and MLP), so each is the identity on the residual
+    stream and the grown model computes exactly the source's function at the start. Returns
+    the names that did not come from ``state``."""
+    own = model.state_dict()
+    missing = []
+    with torch.no_grad():
+        for name, t in own.items():
+            if name in state and state[name].shape == t.shape:
+                t.copy_(state[name])
+            elif name.startswith("blocks."):
+                missing.append(name)
+                if name.endswith(("attn.proj.weight", "attn.proj.bias",
+                                  "mlp.proj.weight", "mlp.proj.bias")):
+                    t.zero_()
+            else:
+                raise ValueError(f"--init-from: {name} {tuple(t.shape)} is not in the "
+                                 "checkpoint with that shape (only depth may grow)")
+    extra = [n for n in state if n not in own]
+    if extra:
+        raise ValueError(f"--init-from: the checkpoint has weights this model lacks: {extra[:3]}")
+    return missing
+
+
 # -- the loop ---------------------------------------------------------------------------------
 def train(cfg: TrainConfig) -> dict:
     """Train, checkpoint, export; returns the training summary (also saved in the model)."""
@@ -341,6 +370,11 @@ def train(cfg: TrainConfig) -> dict:
                             betas=(0.9, 0.95))
     gen = torch.Generator().manual_seed(cfg.seed)
     start_it, history, elapsed0 = 0, [], 0.0
+    if cfg.init_from and not (cfg.resume and ckpt_path.exists()):
+        src = load_checkpoint(cfg.init_from)
+        grow_from(model, src["ema"] if src.get("ema") is not None else src["model"])
+        if ema is not None:
+            ema.load_state_dict(model.state_dict())
     if cfg.resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
         model.load_state_dict(ck["model"])

@@ -92,7 +92,7 @@ class MetaFilterEngine:
     """Owns the TorchScript model and the KV cache of every meta-filter stream."""
 
     def __init__(self, model_path: str | os.PathLike = DEFAULT_MODEL, max_streams: int = 256,
-                 threads: int | None = None):
+                 threads: int | None = None, kv_bf16: bool = False):
         if threads:
             torch.set_num_threads(threads)
         extra = {"meta.json": ""}
@@ -115,8 +115,12 @@ class MetaFilterEngine:
         # Older exported files have no cache_layout(): their cache is slot-major at dim 1.
         self.strided_cache = hasattr(self.model, "cache_layout")
         self._slot_dim = 2 if self.strided_cache else 1
+        # kv_bf16: keys and values in bfloat16, half the bytes a step reads (the attention
+        # reads every stream's whole window at every step: memory-bound). Estimates then
+        # differ from forward's by that rounding (measured by service.bench).
+        self.kv_bf16 = kv_bf16
         with torch.inference_mode():
-            self.cache = self.model.new_cache(0)
+            self.cache = self._new_cache(0)
         self._free: list[int] = []  # a heap: the lowest free slot first keeps streams packed
         self._grow(min(8, max_streams))
         # A lone stream's inputs, written in place through numpy views: building its four
@@ -136,10 +140,21 @@ class MetaFilterEngine:
         """Streams the cache tensor has room for now (it grows up to ``max_streams``)."""
         return int(self.cache.shape[self._slot_dim])
 
+    def _new_cache(self, n_slots: int) -> torch.Tensor:
+        if not self.kv_bf16:
+            return self.model.new_cache(n_slots)
+        try:
+            return self.model.new_cache(n_slots, True)
+        except RuntimeError:  # a file exported before the option: new_cache(n) only
+            raise ValueError(f"{self.model_path} has no bfloat16 cache (exported before it); "
+                             "export it again with `python -m training.export --model "
+                             f"{self.model_path} --out NEW.pt`, or keep the float32 cache") \
+                from None
+
     def _grow(self, capacity: int) -> None:
         """Enlarge the cache to ``capacity`` slots (doubling, so amortised O(1) per stream)."""
         with torch.inference_mode():
-            extra = self.model.new_cache(capacity - self._capacity)
+            extra = self._new_cache(capacity - self._capacity)
             self.cache = torch.cat([self.cache, extra], dim=self._slot_dim)
         for slot in range(self._capacity, capacity):
             heapq.heappush(self._free, slot)

@@ -15,6 +15,7 @@ class ModelStatus(BaseModel):
     loaded: bool
     path: str
     error: str | None
+    kv_cache: str  # the meta-filter's KV-cache dtype (EVAP_KV_CACHE)
 
 
 class ZenohStatus(BaseModel):
@@ -48,7 +49,7 @@ async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
     zenoh = {"enabled": settings.zenoh, "up": bridge is not None and bridge.up,
              "error": None if bridge is None else bridge.error}
     model = {"loaded": backends.model_loaded, "path": str(settings.model),
-             "error": backends.model_error}
+             "error": backends.model_error, "kv_cache": settings.kv_cache}
     ready = backends.model_loaded and (not settings.zenoh or zenoh["up"])
     body = {"ready": ready, "model": model, "zenoh": zenoh,
             "backends": [b.name for b in backends.all()], "sessions": len(store)}
