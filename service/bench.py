@@ -18,8 +18,9 @@ query per stream over a contiguous cache as long as the streams' mean window, ev
 ``kv_cache_bf16``: the same model with its KV cache in bfloat16 (``EVAP_KV_CACHE``): how far
 its estimates are from the float32 cache's (which equal ``forward``) over the experiment,
 and the batched step of both caches taking turns tick by tick (a ratio under the same
-conditions). ``--compare-model`` times the batched step of another model file in the same run (e.g. one
-exported before the strided cache layout), for a ratio measured under the same conditions.
+conditions). ``--compare-model`` times the batched step of another model file in the same
+run (e.g. one exported before the strided cache layout), for a ratio under the same
+conditions.
 
 The experiment is ``--instance`` of ``--test-set`` (SPEC 4 file; it must have at least
 ``--steps`` samples), or, without a set, one simulated instance of the nominal plant.
