@@ -271,6 +271,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-http", action="store_true", help="skip the HTTP legs (wrk)")
     ap.add_argument("--microbatch-ms", default="2")
     ap.add_argument("--threads", default="1", help="EVAP_THREADS (torch) of the service")
+    ap.add_argument("--kv-cache", default="float32",
+                    help="EVAP_KV_CACHE of the meta_filter runs, comma-separated: one run each "
+                         "(float32 is reported as meta_filter, others as meta_filter@DTYPE)")
     ap.add_argument("--json", default=None, help="write the results here too")
     a = ap.parse_args(argv)
 
@@ -292,22 +295,27 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...",
               file=sys.stderr)
         out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads, tmp)
-    for backend in backends:
+    runs = [(backend, "float32") for backend in backends if backend != "meta_filter"]
+    runs += [("meta_filter", kv.strip()) for kv in a.kv_cache.split(",") if kv.strip()
+             if "meta_filter" in backends]
+    for backend, kv_cache in runs:
+        label = backend if kv_cache == "float32" else f"{backend}@{kv_cache}"
         server = start_service(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
                                EVAP_ZENOH="on", EVAP_MICROBATCH_MS=a.microbatch_ms,
-                               EVAP_THREADS=a.threads, EVAP_MAX_SESSIONS="512")
+                               EVAP_THREADS=a.threads, EVAP_MAX_SESSIONS="512",
+                               EVAP_KV_CACHE=kv_cache)
         res = {}
         try:
             if not a.no_http:
-                print(f"{backend}: HTTP with wrk for {a.seconds:g} s ...", file=sys.stderr)
+                print(f"{label}: HTTP with wrk for {a.seconds:g} s ...", file=sys.stderr)
                 res["http"] = bench_http(server.url, backend, a.seconds, a.wrk_threads)
-            print(f"{backend}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed and "
+            print(f"{label}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed and "
                   f"{a.burst_runs} bursts ...", file=sys.stderr)
             res["zenoh"] = bench_zenoh(server.url, server.zenoh_endpoint, backend,
                                        a.zenoh_samples, a.zenoh_window, a.burst_runs)
         finally:
             server.stop()
-        out["backends"][backend] = res
+        out["backends"][label] = res
     out["machine"]["loadavg_after"] = os.getloadavg()
     text = json.dumps(out, indent=2)
     print(text)
