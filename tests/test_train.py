@@ -195,6 +195,9 @@ def test_a_run_grown_from_a_shallower_checkpoint_starts_as_its_function(tmp_path
     # a width change is refused (only depth may grow)
     with pytest.raises(ValueError, match="only depth"):
         grow_from(MetaFilter(dataclasses.replace(cfg3, d_model=32)), ck["ema"])
+    bad = {**ck["ema"], "blocks.1.mlp.fc.weight": torch.zeros(3, 3)}  # a source block, reshaped
+    with pytest.raises(ValueError, match="blocks.1.mlp.fc.weight"):
+        grow_from(MetaFilter(cfg3), bad)
     # and the run itself: the grown run's model trains from there
     summary = train(tiny(tmp_path, iters=20, val_every=20, n_layer=3, init_from=str(src_ckpt),
                          out=str(tmp_path / "grown"), export=str(tmp_path / "g.pt")))

@@ -329,12 +329,13 @@ def grow_from(model: MetaFilter, state: dict) -> list[str]:
     stream and the grown model computes exactly the source's function at the start. Returns
     the names that did not come from ``state``."""
     own = model.state_dict()
+    depth = len({n.split(".")[1] for n in state if n.startswith("blocks.")})
     missing = []
     with torch.no_grad():
         for name, t in own.items():
             if name in state and state[name].shape == t.shape:
                 t.copy_(state[name])
-            elif name.startswith("blocks."):
+            elif name.startswith("blocks.") and int(name.split(".")[1]) >= depth:
                 missing.append(name)
                 if name.endswith(("attn.proj.weight", "attn.proj.bias",
                                   "mlp.proj.weight", "mlp.proj.bias")):
