@@ -25,6 +25,9 @@ cache where it lies, without gathering it. The engine gives out the lowest free 
 hands the model a round's rows sorted by slot, so a round of the streams opened together is
 one view. Files exported before that layout ((layer, slot, position, key|value, head,
 d_head), a gather per step) still load and give the same estimates, only slower.
+The cache is float32 by default (estimates equal ``forward``); ``kv_bf16`` keeps keys and
+values in bfloat16 (half the bytes a batched step reads; estimates then differ from
+``forward``'s by that rounding, see ``service.bench``).
 The engine is not thread-safe: call it from one thread.
 """
 
