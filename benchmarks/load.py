@@ -295,9 +295,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...",
               file=sys.stderr)
         out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads, tmp)
-    runs = [(backend, "float32") for backend in backends if backend != "meta_filter"]
-    runs += [("meta_filter", kv.strip()) for kv in a.kv_cache.split(",") if kv.strip()
-             if "meta_filter" in backends]
+    kv_caches = [kv.strip() for kv in a.kv_cache.split(",") if kv.strip()]
+    runs = [(backend, kv) for backend in backends
+            for kv in (kv_caches if backend == "meta_filter" else ["float32"])]
     for backend, kv_cache in runs:
         label = backend if kv_cache == "float32" else f"{backend}@{kv_cache}"
         server = start_service(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,

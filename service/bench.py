@@ -80,17 +80,27 @@ def time_steps(f, u: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ticks(B: int) -> int:
+    return max(50, 1000 // B)
+
+
+def _stream_lengths(engine, B: int, room: int = 0) -> np.ndarray:
+    """B stream lengths past n_ctx at different phases of the window cycle: the whole cycle
+    (rebuilds fall on different ticks), or, with ``room`` > 0, only phases whose windows
+    (of different lengths) stay short of full for ``room`` more samples."""
+    period = engine.n_ctx - engine.anchor - engine.keep + 1  # samples between two rebuilds
+    phases = max(1, period - room - 1) if room else period
+    return engine.n_ctx + 1 + (np.arange(B) * 53) % phases
+
+
 def batched_cost(engine, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dict:
     """Cost of ``step_many`` per session-step for each batch size B (see the docstring)."""
     tokens = np.concatenate([u, y], axis=1)
-    period = engine.n_ctx - engine.anchor - engine.keep + 1  # samples between two rebuilds
     out = {}
     for B in sizes:
-        ticks = max(50, 1000 // B)
-        # Streams at every phase of the window cycle: rebuilds fall on different ticks.
-        mixed = engine.n_ctx + 1 + (np.arange(B) * 53) % period
-        # Streams whose windows (of different lengths) stay short of full for all the ticks.
-        room = engine.n_ctx + 1 + (np.arange(B) * 53) % max(1, period - ticks - 1)
+        ticks = _ticks(B)
+        mixed = _stream_lengths(engine, B)
+        room = _stream_lengths(engine, B, room=ticks)
         calls, mean_window = _timed_ticks(engine, tokens, mixed, ticks)
         steady, _ = _timed_ticks(engine, tokens, room, ticks)
         out[str(B)] = {"us_per_session_step": float(calls.sum() / (B * ticks)),
@@ -137,11 +147,10 @@ def kv_cache_ab(engines: dict, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) 
     engines taking turns tick by tick: a ratio measured under the same conditions."""
     tokens = np.concatenate([u, y], axis=1)
     first = next(iter(engines.values()))
-    period = first.n_ctx - first.anchor - first.keep + 1
     out = {}
     for B in sizes:
-        ticks = max(50, 1000 // B)
-        lengths = first.n_ctx + 1 + (np.arange(B) * 53) % period
+        ticks = _ticks(B)
+        lengths = _stream_lengths(first, B)
         runs = {name: _restored(e, tokens, lengths, ticks) for name, e in engines.items()}
         spent = dict.fromkeys(engines, 0)
         for t in range(ticks):
