@@ -18,9 +18,11 @@ query per stream over a contiguous cache as long as the streams' mean window, ev
 ``kv_cache_bf16``: the same model with its KV cache in bfloat16 (``EVAP_KV_CACHE``): how far
 its estimates are from the float32 cache's (which equal ``forward``) over the experiment,
 and the batched step of both caches taking turns tick by tick (a ratio under the same
-conditions). ``--compare-model`` times the batched step of another model file in the same
-run (e.g. one exported before the strided cache layout), for a ratio under the same
-conditions.
+conditions). ``rebuild``: the one-stream call that rebuilds a full window (the latency
+spike of each window cycle; files with ``extend`` re-encode only the latest samples after
+the cached prefix). ``--compare-model`` runs the batched step of another model file (e.g.
+one exported before ``extend`` or before the strided cache layout) taking turns with the
+model's, tick by tick, and the rebuild of both: ratios under the same conditions.
 
 The experiment is ``--instance`` of ``--test-set`` (SPEC 4 file; it must have at least
 ``--steps`` samples), or, without a set, one simulated instance of the nominal plant.
@@ -141,9 +143,9 @@ def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
     return calls, mean_window
 
 
-def kv_cache_ab(engines: dict, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dict:
-    """The batched step of each engine (e.g. a float32 and a bfloat16 cache of one model)
-    on the same streams (the mixed phases of ``batched_cost``, rebuilds included), the
+def batched_ab(engines: dict, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dict:
+    """The batched step of each engine (a float32 and a bfloat16 cache of one model, or two
+    model files) on the same streams (the mixed phases of ``batched_cost``, rebuilds included), the
     engines taking turns tick by tick: a ratio measured under the same conditions."""
     tokens = np.concatenate([u, y], axis=1)
     first = next(iter(engines.values()))
@@ -184,10 +186,32 @@ def kv_cache_agreement(exact, other, u: np.ndarray, y: np.ndarray) -> dict:
             "x_std_max_abs": d_std.max(0).tolist(), "samples": len(u)}
 
 
+def rebuild_cost(engine, u: np.ndarray, y: np.ndarray, reps: int = 30) -> dict:
+    """The one-stream call that rebuilds a full window (a stream restored to exactly n_ctx
+    samples, then stepped once), ms: the latency spike every stream meets once per window
+    cycle."""
+    tokens = np.concatenate([u, y], axis=1)
+    n = engine.n_ctx
+    if len(tokens) < n + reps:
+        raise SystemExit(f"the rebuild bench needs {n + reps} samples: raise --steps")
+    ms = np.empty(reps)
+    for r in range(reps):
+        s = engine.open()
+        engine.restore([s], tokens[None, r:r + n])
+        t0 = time.perf_counter_ns()
+        engine.step_many([s], u[r + n][None], y[r + n][None])
+        ms[r] = (time.perf_counter_ns() - t0) * 1e-6
+        assert s.pos < n, "the timed call did not rebuild the window"
+        engine.close(s)
+    return {"p50_ms": float(np.percentile(ms, 50)), "min_ms": float(ms.min()), "reps": reps,
+            "from_prefix": engine.rebuild_from_prefix}
+
+
 def batched_report(engine, model: str, exp: dict) -> dict:
     layout = "strided" if engine.strided_cache else "gathered (exported before the strided one)"
     return {"model": model, "cache_layout": layout,
-            "sizes": batched_cost(engine, exp["u"], exp["y"])}
+            "sizes": batched_cost(engine, exp["u"], exp["y"]),
+            "rebuild": rebuild_cost(engine, exp["u"], exp["y"])}
 
 
 def attention_floor(engine, B: int, n_keys: int, reps: int = 20) -> float:
@@ -256,10 +280,14 @@ def main() -> None:
     else:
         out["kv_cache_bf16"] = {
             "agreement_with_float32": kv_cache_agreement(engine, bf16, exp["u"], exp["y"]),
-            "ab": kv_cache_ab({"float32": engine, "bfloat16": bf16}, exp["u"], exp["y"])}
+            "ab": batched_ab({"float32": engine, "bfloat16": bf16}, exp["u"], exp["y"])}
     if args.compare_model:
-        other = load_meta_filter(Path(args.compare_model), max_streams=max(BATCH_SIZES))
-        out["batched_step_compared"] = batched_report(other, args.compare_model, exp)
+        other = load_meta_filter(Path(args.compare_model), max_streams=max(BATCH_SIZES) + 1)
+        out["batched_step_compared"] = {
+            "model": args.compare_model,
+            "ab": batched_ab({"model": engine, "compared": other}, exp["u"], exp["y"]),
+            "rebuild": {"model": rebuild_cost(engine, exp["u"], exp["y"]),
+                        "compared": rebuild_cost(other, exp["u"], exp["y"])}}
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

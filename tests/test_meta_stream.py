@@ -36,6 +36,33 @@ def model_path(tmp_path_factory, request):
 def test_cache_layouts_old_and_new(model_path):
     engine = MetaFilterEngine(model_path)
     assert engine.strided_cache == (model_path != CACHE_V1)
+    # Files with extend() rebuild a window from its cached prefix; the old file re-encodes it.
+    assert engine.rebuild_from_prefix == (model_path != CACHE_V1 and engine.anchor > 0)
+
+
+@pytest.mark.parametrize("after_gap", [True, False])
+def test_extend_equals_forward_on_the_whole_window(tmp_path, streams, after_gap):
+    """extend() after a prefill of the first `start` samples, into slots out of order, gives
+    forward's estimates at the later positions (with and without the gap embedding), and
+    leaves the prefix's keys and values as they were."""
+    path = export_untrained(tmp_path / "tiny.pt", preset="tiny", seed=5)
+    m = torch.jit.load(str(path)).eval()
+    w = torch.from_numpy(streams[:, 100:100 + 50]).float()  # 4 windows of 50 samples
+    start, slots = 16, torch.tensor([5, 0, 3, 1])
+    gap_at = torch.full((4,), start if after_gap else 50, dtype=torch.long)
+    with torch.inference_mode():
+        ref_mean, ref_std = m.forward(w, gap_at)
+        cache = m.new_cache(6)
+        m.prefill(w[:, :start], cache, slots)
+        prefix = cache[:, :, :, :, :start].clone()
+        mean, std = m.extend(w[:, start:], cache, slots, start, after_gap)
+        if after_gap:  # the gap embedding changes the estimates: the test can fail
+            assert (m.forward(w)[0][:, start:] - ref_mean[:, start:]).abs().max() > 1e-3
+    np.testing.assert_allclose(mean.numpy(), ref_mean[:, start:].numpy(), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(std.numpy(), ref_std[:, start:].numpy(), atol=1e-5, rtol=1e-5)
+    assert torch.equal(cache[:, :, :, :, :start], prefix)
+    with pytest.raises(torch.jit.Error, match="do not fit n_ctx"):
+        m.extend(w, m.new_cache(6), slots, 20, False)  # 20 + 50 > n_ctx = 64
 
 
 @pytest.fixture(scope="module")

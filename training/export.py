@@ -1,8 +1,9 @@
 """TorchScript export of the meta-filter, with its metadata as JSON inside the file (SPEC 4).
 
 The exported file needs nothing but ``torch.jit.load``: methods ``forward(w, gap_at)``,
-``new_cache(n)``, ``prefill(w, cache, slots, gap_at)`` and ``step(w, cache, slots, pos,
-after_gap)`` (see :mod:`training.model`; the gap arguments are optional), all on *raw*
+``new_cache(n, bf16)``, ``prefill(w, cache, slots, gap_at)``, ``extend(w, cache, slots,
+start, after_gap)`` and ``step(w, cache, slots, pos, after_gap)`` (see
+:mod:`training.model`; the gap and bf16 arguments are optional), all on *raw*
 ``(u1, u2, y)`` samples, and ``meta.json`` with the
 configuration, normalisation constants, names, window scheme and training summary.
 """

@@ -138,6 +138,27 @@ class CausalSelfAttention(nn.Module):
             y = torch.cat(ys, dim=0)  # (B, H, 1, dh)
         return self.proj(y.reshape(B, C).to(x.dtype))
 
+    def extend(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
+               slot_list: list[int], start: int, mask: torch.Tensor) -> torch.Tensor:
+        """T new tokens per stream at positions start..start+T-1, after the keys and values
+        the cache already holds at 0..start-1 of each slot.
+
+        x (B, T, d); cache (2, S, H, n_ctx, dh) as in ``step``; slots (B,) long (and as a
+        list); mask
+        (T, start + T) additive: token i attends to positions 0..start+i. What ``forward``
+        computes for those positions of the whole window, without recomputing the first
+        ``start``.
+        """
+        B, T, C = x.shape
+        q, k, v = self._heads(x)  # (B, H, T, dh)
+        n = start + T
+        cache[:, :, :, start:n].index_copy_(1, slots, torch.stack([k, v]).to(cache.dtype))
+        # (2, B, H, n, dh): the slots' keys and values, stacked from views (index_select
+        # on this 5-d cache measured several times slower: a rebuild's only copy)
+        kv = torch.stack([cache[:, s, :, :n] for s in slot_list], dim=1)
+        y = F.scaled_dot_product_attention(q.to(cache.dtype), kv[0], kv[1], attn_mask=mask)
+        return self.proj(y.transpose(1, 2).reshape(B, T, C).to(x.dtype))
+
 
 class MLP(nn.Module):
     def __init__(self, cfg: ModelConfig):
@@ -171,6 +192,11 @@ class Block(nn.Module):
              masks: list[torch.Tensor | None]) -> torch.Tensor:
         x = x + self.attn.step(self.ln_1(x), cache, slots, pos, rows, runs, masks)
         return x + self.mlp.step(self.ln_2(x))
+
+    def extend(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
+               slot_list: list[int], start: int, mask: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn.extend(self.ln_1(x), cache, slots, slot_list, start, mask)
+        return x + self.mlp(self.ln_2(x))
 
 
 class MetaFilter(nn.Module):
@@ -343,6 +369,35 @@ class MetaFilter(nn.Module):
         h, kv = self._encode(z, True, gap_at)
         for layer in range(self.n_layer):
             cache[layer, :, :, :, :T].index_copy_(1, slots, kv[layer].to(cache.dtype))
+        x_hat, log_var = self._outputs(h, z)
+        return x_hat, self._std(log_var)
+
+    @torch.jit.export
+    def extend(self, w: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor, start: int,
+               after_gap: bool = False):
+        """Encode windows' continuations w (B, T, 3) raw into positions start..start+T-1 of
+        ``slots``' cache, whose positions 0..start-1 must hold the keys and values of the
+        same windows' first ``start`` samples (written by ``prefill``, ``step`` or an
+        earlier ``extend``). ``after_gap``: the T samples follow a gap (as ``gap_at =
+        start`` in ``forward``).
+
+        Returns the estimates at positions start..start+T-1 (B, T, n_x) twice: those of
+        ``forward`` on the whole window, without re-encoding its first ``start`` samples
+        (a window rebuild keeps the stream's first samples, whose keys never change).
+        """
+        z = self.normalise(w)
+        T = z.shape[1]
+        if start < 0 or start + T > self.n_ctx:
+            raise ValueError(f"positions {start}..{start + T - 1} do not fit n_ctx {self.n_ctx}")
+        h = self.wte(z) + self.wpe(torch.arange(start, start + T, device=z.device))
+        if after_gap:
+            h = h + self.wge
+        keys = torch.arange(start + T, device=z.device)
+        mask = torch.zeros(T, start + T, dtype=cache.dtype, device=z.device).masked_fill(
+            keys[None, :] > keys[start:, None], float("-inf"))  # causal, shifted by start
+        slot_list: list[int] = slots.tolist()
+        for layer, block in enumerate(self.blocks):
+            h = block.extend(h, cache[layer], slots, slot_list, start, mask)
         x_hat, log_var = self._outputs(h, z)
         return x_hat, self._std(log_var)
 

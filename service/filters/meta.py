@@ -7,8 +7,10 @@ Stream sample k is estimated from the samples of its current *window*:
 * while ``k < N`` the window is samples 0..k, as in the paper;
 * when the window would exceed N samples it is rebuilt: samples 0..P-1 (the start of the
   stream, whose cached keys and values never change), then the latest ``(N - P) // 2``
-  samples (the new one included), marked by the model's gap embedding. That window is
-  re-encoded in one pass and streaming goes on one cached sample at a time.
+  samples (the new one included), marked by the model's gap embedding. The latest samples
+  are encoded in one pass after the prefix, whose cached keys and values stay where they
+  are (``extend``; files exported before it re-encode the whole window with ``prefill``),
+  and streaming goes on one cached sample at a time.
 
 So once a stream is longer than N its window is the stream's first P samples followed by
 between ``(N - P) // 2`` and ``N - P`` of the latest ones, and each estimate equals the model's
@@ -51,7 +53,7 @@ def freeze(model: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
     """The model with its weights folded in as constants (``torch.jit.freeze``), keeping the
     streaming methods: the same arithmetic without an attribute lookup at every use of a
     parameter (a one-stream step is about 150 small operations, mostly overhead)."""
-    keep = [name for name in ("step", "prefill", "new_cache", "cache_layout")
+    keep = [name for name in ("step", "prefill", "extend", "new_cache", "cache_layout")
             if hasattr(model, name)]
     return torch.jit.freeze(model, preserved_attrs=keep)
 
@@ -118,6 +120,9 @@ class MetaFilterEngine:
         # Older exported files have no cache_layout(): their cache is slot-major at dim 1.
         self.strided_cache = hasattr(self.model, "cache_layout")
         self._slot_dim = 2 if self.strided_cache else 1
+        # Models with extend() rebuild a window without re-encoding its kept prefix (whose
+        # keys and values never change); older files re-encode the whole window.
+        self.rebuild_from_prefix = self.anchor > 0 and hasattr(self.model, "extend")
         # kv_bf16: keys and values in bfloat16, half the bytes a step reads (the attention
         # reads every stream's whole window at every step: memory-bound). Estimates then
         # differ from forward's by that rounding (measured by service.bench).
@@ -273,14 +278,20 @@ class MetaFilterEngine:
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             if refill:
                 # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
-                w = np.stack([np.vstack([streams[i].prefix, streams[i].recent(self.keep - 1),
-                                         tokens[i]]) for i in refill])
                 slots = torch.from_numpy(np.array([streams[i].slot for i in refill]))
-                w = torch.from_numpy(w).float()
-                if self.anchor:
+                latest = [np.vstack([streams[i].recent(self.keep - 1), tokens[i]])
+                          for i in refill]
+                if self.rebuild_from_prefix:  # the prefix's keys stay where they are
+                    w = torch.from_numpy(np.stack(latest)).float()
+                    mean, std = self.model.extend(w, self.cache, slots, self.anchor, True)
+                elif self.anchor:
+                    w = np.stack([np.vstack([streams[i].prefix, r])
+                                  for i, r in zip(refill, latest, strict=True)])
                     gap_at = torch.full((len(refill),), self.anchor, dtype=torch.long)
-                    mean, std = self.model.prefill(w, self.cache, slots, gap_at)
+                    mean, std = self.model.prefill(torch.from_numpy(w).float(), self.cache,
+                                                   slots, gap_at)
                 else:
+                    w = torch.from_numpy(np.stack(latest)).float()
                     mean, std = self.model.prefill(w, self.cache, slots)
                 self._commit(streams, refill, tokens, mean[:, -1], std[:, -1], results,
                              new_pos=self.anchor + self.keep)
