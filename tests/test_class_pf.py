@@ -1,16 +1,19 @@
-"""The class particle filter: better than the nominal EKF on x1, honest std, reproducible.
+"""The class particle filters: better than the nominal EKF on x1, honest std, reproducible;
+the EKF-per-particle one reduces to the project's EKF when the class is a single plant.
 
 Kept small (few instances, few thousand particles, short records); the SPEC-sized figure
 is measured with ``python -m training.class_pf``.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from service.filters.ekf import EKF
-from training.class_pf import ClassParticleFilter
-from training.simulate import sample_instances
+from service.filters.ekf import EKF, P0_DIAG
+from training.class_pf import ClassEKFParticleFilter, ClassParticleFilter
+from training.simulate import DEFAULT_PRIOR, sample_instances
 
 N_INST, T, N_PART = 4, 150, 3000
 
@@ -111,6 +114,51 @@ def test_no_particle_in_range_raises_and_leaves_filter_unchanged():
     with pytest.raises(FloatingPointError, match="no particle"):
         pf.step([191.7, 215.9], [50.0])
     after = _snapshot(pf)
+    assert before[0] == after[0] and before[4] == after[4]
+    for a, b in zip(before[1:4], after[1:4], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_ekf_pf_of_a_one_plant_class_is_that_plants_ekf(data):
+    """With no parameter spread (every particle the nominal plant) and the EKF's P0, each
+    particle runs the EKF of the nominal plant: the mixture equals ``EKF(None)`` (CasADi's
+    automatic Jacobian there, a complex step here), estimates and std."""
+    one_plant = dataclasses.replace(DEFAULT_PRIOR, param_spread=0.0)
+    pf = ClassEKFParticleFilter(8, prior=one_plant, p0_diag=P0_DIAG, jitter=0.0)
+    a_x, a_s = run(pf, data["u"][1], data["y"][1])
+    b_x, b_s = run(EKF(None), data["u"][1], data["y"][1])
+    np.testing.assert_allclose(a_x, b_x, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a_s, b_s, atol=1e-9, rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def ekf_pf_estimates(data):
+    est = [run(ClassEKFParticleFilter(1000, seed=i), data["u"][i], data["y"][i])
+           for i in range(N_INST)]
+    return np.stack([e[0] for e in est]), np.stack([e[1] for e in est])
+
+
+def test_ekf_pf_beats_the_nominal_ekf_and_its_std_is_honest(data, ekf_pf_estimates):
+    x_hat, x_std = ekf_pf_estimates
+    nominal = np.stack([run(EKF(None), data["u"][i], data["y"][i])[0] for i in range(N_INST)])
+    rmse = np.sqrt(((x_hat - data["x"]) ** 2).mean(axis=(0, 1)))
+    rmse_n = np.sqrt(((nominal - data["x"]) ** 2).mean(axis=(0, 1)))
+    assert rmse[0] < 0.8 * rmse_n[0] and rmse[1] < np.sqrt(2.0), (rmse, rmse_n)
+    z = ((x_hat - data["x"]) / x_std)[:, 20:].reshape(-1, 2)
+    rms = np.sqrt((z**2).mean(axis=0))
+    assert np.all((rms > 0.5) & (rms < 2.5)), rms
+    # at k = 0 X2's posterior is its prior (y says nothing of it): mean x_s, std 0.2 x_s/sqrt 3
+    np.testing.assert_allclose(x_hat[:, 0, 0], 25.0, atol=1e-9)
+    np.testing.assert_allclose(x_std[:, 0, 0], 0.2 * 25.0 / np.sqrt(3.0), rtol=1e-9)
+
+
+def test_ekf_pf_bad_input_raises_and_leaves_filter_unchanged():
+    pf = ClassEKFParticleFilter(300, seed=2)
+    pf.step([191.7, 215.9], [50.0])
+    before = pf.k, pf.x.copy(), pf.P.copy(), pf.p.copy(), pf.rng.bit_generator.state
+    with pytest.raises(ValueError, match="y must be finite"):
+        pf.step([191.7, 215.9], [np.nan])
+    after = pf.k, pf.x.copy(), pf.P.copy(), pf.p.copy(), pf.rng.bit_generator.state
     assert before[0] == after[0] and before[4] == after[4]
     for a, b in zip(before[1:4], after[1:4], strict=True):
         np.testing.assert_array_equal(a, b)

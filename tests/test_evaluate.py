@@ -295,6 +295,15 @@ def test_reference_parts_merge_into_the_run_over_all_their_instances(tmp_path):
     assert [r.split("|")[1].strip() for r in rows] == ["`class_pf` (instances 0..2)"]
     x2, p2 = whole["class_pf"]["rmse"]["x"]
     assert rows[0].split("|")[2].strip() == f"{x2:.3g} / {p2:.3g}"
+    # a run of the other class filter beside them gets its own row, from its own run
+    ev.evaluate(path, runs / "ref_k_ekf", ["class_ekf_pf"], instances="0:3", **kw)
+    ekf_pf = json.loads((runs / "ref_k_ekf" / "metrics.json").read_text())["backends"]
+    rows = [r for r in kind_table(runs / "eval_k").splitlines() if "(instances" in r]
+    assert [r.split("|")[1].strip() for r in rows] == ["`class_pf` (instances 0..2)",
+                                                      "`class_ekf_pf` (instances 0..2)"]
+    x2, p2 = ekf_pf["class_ekf_pf"]["rmse"]["x"]
+    assert rows[1].split("|")[2].strip() == f"{x2:.3g} / {p2:.3g}"
+    (runs / "ref_k_ekf" / "metrics.json").unlink()
     # with only the first part, the EKF is recomputed on instance 0 alone
     (runs / "ref_k_rest" / "metrics.json").unlink()
     rows = [r for r in kind_table(runs / "eval_k").splitlines() if "(instances 0..0)" in r]

@@ -111,6 +111,13 @@ def _class_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
     return ClassParticleFilter(n_particles=opt.pf_particles, seed=opt.seed)
 
 
+def _class_ekf_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
+    _needs_nominal_Ts("class_ekf_pf", opt)
+    from training.class_pf import ClassEKFParticleFilter
+
+    return ClassEKFParticleFilter(n_particles=opt.pf_particles, seed=opt.seed)
+
+
 # name -> factory(params (19,), options) -> a fresh StreamingFilter for one instance.
 BACKENDS: dict[str, Callable[[np.ndarray, Options], StreamingFilter]] = {
     "meta_filter": _meta_filter,
@@ -119,6 +126,7 @@ BACKENDS: dict[str, Callable[[np.ndarray, Options], StreamingFilter]] = {
     "ekf_augmented": _ekf_augmented,
     "ekf_nominal": _ekf_nominal,
     "class_pf": _class_pf,
+    "class_ekf_pf": _class_ekf_pf,
 }
 CLOCKS = {"process": time.process_time_ns, "perf": time.perf_counter_ns}
 
@@ -331,14 +339,17 @@ def main(argv: list[str] | None = None) -> dict:
                              + ",".join(DEFAULT_BACKENDS) + "). ekf_oracle: EKF with each "
                              "instance's parameters; ekf_augmented: EKF estimating UA2, other "
                              "parameters given; ekf_nominal: EKF with nominal parameters; "
-                             "class_pf: particle filter over the class prior (slow)")
+                             "class_pf: particle filter over the class prior (slow); "
+                             "class_ekf_pf: particles over the parameters, each with an EKF "
+                             "of the state (Rao-Blackwellised, about 12 ms a step at 20000)")
     parser.add_argument("--instances", default=None, metavar="I0:I1",
                         help="evaluate only instances I0..I1-1 (Python slice; default all)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads during the runs (default 1)")
     parser.add_argument("--pf-particles", type=int, default=20000,
-                        help="particles of class_pf (default 20000)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of class_pf (default 0)")
+                        help="particles of class_pf and class_ekf_pf (default 20000)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of class_pf and class_ekf_pf (default 0)")
     parser.add_argument("--clock", choices=list(CLOCKS), default="process",
                         help="what times each step: process = CPU time of this process "
                              "(default), perf = wall-clock time")

@@ -6,9 +6,9 @@ Each DIR is a ``training.evaluate`` output; the table of a kind lists every back
 (all samples, k < 200, k >= 200), 95 % coverage and unphysical estimates, and the
 measurement alone as the P2 estimate (``y alone``). Where ``make reference`` wrote
 ``ref_<kind>`` beside ``eval_<kind>`` (and any ``ref_<kind>_<part>``: more instances of the
-same set, run apart; the filter is seeded per instance, so parts equal one run), the class
-particle filter follows, with every backend of the evaluation recomputed on the same
-instances beside it.
+same set, run apart; the filter is seeded per instance, so parts equal one run), each class
+filter found there (``class_pf``, ``class_ekf_pf``) follows, with every backend of the
+evaluation recomputed on the same instances beside it (unless it ran on all of them).
 """
 
 from __future__ import annotations
@@ -36,29 +36,34 @@ def _rows(metrics: dict, suffix: str = "") -> list[str]:
     return rows
 
 
-def _reference(eval_dir: Path, kind: str, test_set: str):
-    """The class particle filter's runs on ``test_set`` beside ``eval_dir``: ``ref_<kind>``
-    and any ``ref_<kind>_<part>`` (e.g. the rest of the set, run apart), merged by instance.
-    Returns (instances (sorted), x_hat, x_std) or None when there is none."""
+REFERENCES = ("class_pf", "class_ekf_pf")  # the class filters of ``make reference``
+
+
+def _reference(eval_dir: Path, kind: str, test_set: str, backend: str = "class_pf"):
+    """A class filter's runs on ``test_set`` beside ``eval_dir``: ``ref_<kind>`` and any
+    ``ref_<kind>_<part>`` (e.g. the rest of the set, run apart) that hold ``backend``,
+    merged by instance. Returns (instances (sorted), x_hat, x_std) or None when there is
+    none."""
     idx, x_hat, x_std, names = [], [], [], []
     for d in sorted(eval_dir.parent.glob(f"ref_{kind}*")):
         if not (d / "metrics.json").exists() or not (
                 d.name == f"ref_{kind}" or d.name.startswith(f"ref_{kind}_")):
             continue
         rm = json.loads((d / "metrics.json").read_text())
-        if rm["test_set"] != test_set:  # e.g. ref_operating_seed7 beside ref_operating
+        # e.g. ref_operating_seed7 beside ref_operating; or a run of the other filter
+        if rm["test_set"] != test_set or backend not in rm["backends"]:
             continue
         r0, r1 = rm["instances"]
         est = np.load(d / "estimates.npz")
         idx.append(np.arange(r0, r1))
-        x_hat.append(est["class_pf"])
-        x_std.append(est["class_pf_std"])
+        x_hat.append(est[backend])
+        x_std.append(est[f"{backend}_std"])
         names.append(d.name)
     if not idx:
         return None
     idx, x_hat, x_std = np.concatenate(idx), np.concatenate(x_hat), np.concatenate(x_std)
     if len(np.unique(idx)) != len(idx):
-        raise ValueError(f"the class_pf runs of {kind} overlap: {names}")
+        raise ValueError(f"the {backend} runs of {kind} overlap: {names}")
     order = np.argsort(idx)
     return idx[order], x_hat[order], x_std[order]
 
@@ -83,21 +88,23 @@ def kind_table(eval_dir: Path) -> str:
              "| " + " | ".join(HEAD) + " |", "|" + "---|" * len(HEAD)]
     lines += _rows(metrics)
     lines.append(f"| y alone (P2) | - / {_f(y_rmse)} | | | | |")
-    ref = _reference(eval_dir, kind, metrics["test_set"])
-    if ref is not None:
+    for backend in REFERENCES:
+        ref = _reference(eval_dir, kind, metrics["test_set"], backend)
+        if ref is None:
+            continue
         idx, pf_x, pf_std = ref
         if idx.min() < i0 or idx.max() >= i1:
-            raise ValueError(f"class_pf of {kind} ran on instances outside {eval_dir}'s")
+            raise ValueError(f"{backend} of {kind} ran on instances outside {eval_dir}'s")
         # Every row on the instances the particle filter ran on, by the evaluation's own
         # metric code (the estimates are what training.evaluate wrote).
         sub = {t: data[t][idx] for t in ("u", "x", "x_noiseless")}
         est = np.load(eval_dir / "estimates.npz")
-        runs = {"class_pf": (pf_x, pf_std)}
+        runs = {backend: (pf_x, pf_std)}
         runs |= {name: (est[name][idx - i0], est[f"{name}_std"][idx - i0]
                         if f"{name}_std" in est else None) for name in metrics["backends"]}
         ms = np.zeros(pf_x.shape[:2])
         if len(idx) == i1 - i0:  # every instance: the rows above are the same set
-            runs = {"class_pf": runs["class_pf"]}
+            runs = {backend: runs[backend]}
         sub_metrics = {"backends": {name: backend_metrics(sub, Run(x, s, ms, []))
                                     for name, (x, s) in runs.items()}}
         lines += _rows(sub_metrics, f" (instances {_label(idx)})")
