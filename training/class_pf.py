@@ -79,12 +79,7 @@ class ClassParticleFilter:
         with np.errstate(invalid="ignore"):
             logw = self.logw - 0.5 * (y[0] - P2) ** 2 / self.prior.r_var
         logw = np.where(ok, logw, -np.inf)
-        top = logw.max()
-        if not np.isfinite(top):
-            raise FloatingPointError(f"{self.name}: no particle explains y[{self.k}]="
-                                     f"{y[0]}; filter state left unchanged")
-        w = np.exp(logw - top)
-        w /= w.sum()
+        w = self._normalised(logw, y)
         x_hat = x @ w
         x_std = np.sqrt(np.maximum(((x - x_hat[:, None]) ** 2) @ w, 0.0))
         idx, p, logw = self._resample(w)
@@ -109,6 +104,15 @@ class ClassParticleFilter:
         """(19,) weighted mean of the parameter particles."""
         w = np.exp(self.logw - self.logw.max())
         return self.p @ (w / w.sum())
+
+    def _normalised(self, logw: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The weights exp(logw), summing to 1; FloatingPointError when all are zero."""
+        top = logw.max()
+        if not np.isfinite(top):
+            raise FloatingPointError(f"{self.name}: no particle explains y[{self.k}]="
+                                     f"{y[0]}; filter state left unchanged")
+        w = np.exp(logw - top)
+        return w / w.sum()
 
     def _resample(self, w: np.ndarray):
         """Resample when the effective sample size of the normalised weights w drops below
@@ -179,12 +183,7 @@ class ClassEKFParticleFilter(ClassParticleFilter):
         with np.errstate(invalid="ignore", over="ignore"):
             logw = self.logw - 0.5 * (e * e / S + np.log(S))
         logw = np.where(np.isfinite(logw), logw, -np.inf)
-        top = logw.max()
-        if not np.isfinite(top):
-            raise FloatingPointError(f"{self.name}: no particle explains y[{self.k}]="
-                                     f"{y[0]}; filter state left unchanged")
-        w = np.exp(logw - top)
-        w /= w.sum()
+        w = self._normalised(logw, y)
         K0, K1 = P01 / S, P11 / S
         x = np.stack([x[0] + K0 * e, x[1] + K1 * e])
         P00, P01, P11 = P00 - K0 * K0 * S, P01 - K0 * K1 * S, P11 - K1 * K1 * S
