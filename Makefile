@@ -2,7 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PORT ?= 8000
 
-.PHONY: test run lint report reference reference-rest clean
+.PHONY: test run lint report reference reference-rest reference-ekf clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -29,7 +29,9 @@ clean:
 # (particle filter over the class prior, 20k particles) on the first 10 instances of each
 # kind: slow (about 20 ms a step). `make reference-rest KIND=operating` runs it on the rest
 # of one kind's set (ref_<kind>_rest; report_kinds merges the two: the filter is seeded
-# per instance, so the parts equal one run over the whole set).
+# per instance, so the parts equal one run over the whole set). `make reference-ekf` runs
+# the Rao-Blackwellised class filter (class_ekf_pf: 20k parameter particles, each with an
+# EKF of the state; about 12 ms a step) on every instance of each kind (ref_<kind>_ekf).
 RUNS ?= runs
 MODEL ?= models/meta_filter.pt
 # operating_seed7: a second operating set (the first has twice the class's share of plants
@@ -62,3 +64,8 @@ reference-rest: $(VENV)/.installed
 	$(PY) -m training.dataset $(SET_$(KIND)) --out $(RUNS)/test_$(KIND).npz --quiet
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_$(KIND).npz --out $(RUNS)/ref_$(KIND)_rest \
 		--backends class_pf --instances 10: --quiet --no-figures
+
+reference-ekf: $(VENV)/.installed
+	$(foreach k,$(KINDS),$(PY) -m training.dataset $(SET_$(k)) --out $(RUNS)/test_$(k).npz \
+		--quiet && $(PY) -m training.evaluate --test-set $(RUNS)/test_$(k).npz \
+		--out $(RUNS)/ref_$(k)_ekf --backends class_ekf_pf --quiet --no-figures &&) true

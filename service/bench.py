@@ -17,10 +17,11 @@ the attention floor (``attention_floor_us``): ``scaled_dot_product_attention`` a
 query per stream over a contiguous cache as long as the streams' mean window, every layer.
 ``kv_cache_bf16``: the same model with its KV cache in bfloat16 (``EVAP_KV_CACHE``): how far
 its estimates are from the float32 cache's (which equal ``forward``) over the experiment,
-and the batched step of both caches taking turns tick by tick (a ratio under the same
-conditions). ``rebuild``: the one-stream call that rebuilds a full window (the latency
-spike of each window cycle; files with ``extend`` re-encode only the latest samples after
-the cached prefix). ``--compare-model`` runs the batched step of another model file (e.g.
+the batched step of both caches taking turns tick by tick (a ratio under the same
+conditions), and the bfloat16 cache's own ``batched_step`` figures. ``rebuild``: the
+one-stream call that rebuilds a full window (the latency spike of each window cycle; files
+with ``extend`` re-encode only the latest samples after the cached prefix).
+``--compare-model`` runs the batched step of another model file (e.g.
 one exported before ``extend`` or before the strided cache layout) taking turns with the
 model's, tick by tick, and the rebuild of both: ratios under the same conditions.
 
@@ -280,7 +281,8 @@ def main() -> None:
     else:
         out["kv_cache_bf16"] = {
             "agreement_with_float32": kv_cache_agreement(engine, bf16, exp["u"], exp["y"]),
-            "ab": batched_ab({"float32": engine, "bfloat16": bf16}, exp["u"], exp["y"])}
+            "ab": batched_ab({"float32": engine, "bfloat16": bf16}, exp["u"], exp["y"]),
+            "batched_step": batched_cost(bf16, exp["u"], exp["y"])}
     if args.compare_model:
         other = load_meta_filter(Path(args.compare_model), max_streams=max(BATCH_SIZES) + 1)
         out["batched_step_compared"] = {
