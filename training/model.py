@@ -138,6 +138,18 @@ class CausalSelfAttention(nn.Module):
             y = torch.cat(ys, dim=0)  # (B, H, 1, dh)
         return self.proj(y.reshape(B, C).to(x.dtype))
 
+    def step_one(self, x: torch.Tensor, cache: torch.Tensor, slot: int,
+                 pos: int) -> torch.Tensor:
+        """``step`` for one stream, its place given as plain ints: x (1, d), writes the new
+        key and value at ``[:, slot, :, pos]`` and attends to positions 0..pos of the slot."""
+        C = x.shape[1]
+        qkv = self.qkv(x).to(cache.dtype)
+        q = qkv[:, :C].view(1, self.n_head, 1, self.d_head)
+        cache[:, slot, :, pos] = qkv[0, C:].view(2, self.n_head, self.d_head)
+        kv = cache[:, slot:slot + 1, :, :pos + 1]  # (2, 1, H, pos + 1, dh), a view
+        y = F.scaled_dot_product_attention(q, kv[0], kv[1])
+        return self.proj(y.reshape(1, C).to(x.dtype))
+
     def extend(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
                slot_list: list[int], start: int, mask: torch.Tensor) -> torch.Tensor:
         """T new tokens per stream at positions start..start+T-1, after the keys and values
@@ -191,6 +203,11 @@ class Block(nn.Module):
              pos: torch.Tensor, rows: torch.Tensor, runs: list[tuple[int, int, int, int]],
              masks: list[torch.Tensor | None]) -> torch.Tensor:
         x = x + self.attn.step(self.ln_1(x), cache, slots, pos, rows, runs, masks)
+        return x + self.mlp.step(self.ln_2(x))
+
+    def step_one(self, x: torch.Tensor, cache: torch.Tensor, slot: int,
+                 pos: int) -> torch.Tensor:
+        x = x + self.attn.step_one(self.ln_1(x), cache, slot, pos)
         return x + self.mlp.step(self.ln_2(x))
 
     def extend(self, x: torch.Tensor, cache: torch.Tensor, slots: torch.Tensor,
@@ -370,6 +387,22 @@ class MetaFilter(nn.Module):
         for layer in range(self.n_layer):
             cache[layer, :, :, :, :T].index_copy_(1, slots, kv[layer].to(cache.dtype))
         x_hat, log_var = self._outputs(h, z)
+        return x_hat, self._std(log_var)
+
+    @torch.jit.export
+    def step_one(self, w: torch.Tensor, cache: torch.Tensor, slot: int, pos: int,
+                 after_gap: bool = False):
+        """``step`` for one stream (w (1, 3) raw), with its slot, position and gap flag as
+        plain ints: the same arithmetic without the batched step's bookkeeping (runs,
+        masks, index tensors), which is much of a lone stream's cost. Returns x_hat, x_std
+        (1, n_x)."""
+        z = self.normalise(w)
+        h = self.wte(z) + self.wpe.weight[pos]
+        if after_gap:
+            h = h + self.wge
+        for layer, block in enumerate(self.blocks):
+            h = block.step_one(h, cache[layer], slot, pos)
+        x_hat, log_var = self._outputs(h, z, True)
         return x_hat, self._std(log_var)
 
     @torch.jit.export

@@ -53,8 +53,8 @@ def freeze(model: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
     """The model with its weights folded in as constants (``torch.jit.freeze``), keeping the
     streaming methods: the same arithmetic without an attribute lookup at every use of a
     parameter (a one-stream step is about 150 small operations, mostly overhead)."""
-    keep = [name for name in ("step", "prefill", "extend", "new_cache", "cache_layout")
-            if hasattr(model, name)]
+    keep = [name for name in ("step", "step_one", "prefill", "extend", "new_cache",
+                              "cache_layout") if hasattr(model, name)]
     return torch.jit.freeze(model, preserved_attrs=keep)
 
 
@@ -106,7 +106,11 @@ class MetaFilterEngine:
         # A lone stream's step through torch's inference rewrites of the frozen graph: the
         # same estimates, about 9 % faster at B = 1 (and slower for batches, so only there).
         # Its own frozen copy: optimize_for_inference rewrites the module it is given.
-        self._lone = torch.jit.optimize_for_inference(freeze(model), other_methods=["step"])
+        # Files with step_one() take a lone stream's place as plain ints (no index tensors,
+        # runs or masks to work out: about 12 % of a one-stream step, measured here).
+        self._step_one = hasattr(model, "step_one")
+        lone = ["step", "step_one"] if self._step_one else ["step"]
+        self._lone = torch.jit.optimize_for_inference(freeze(model), other_methods=lone)
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
@@ -261,8 +265,13 @@ class MetaFilterEngine:
             if len(extend) == 1:
                 s = streams[extend[0]]
                 self._lone_w_np[0] = tokens[extend[0]]
-                self._lone_where_np[:] = (s.slot, s.pos, s.gapped)
-                mean, std = self._lone.step(self._lone_w, self.cache, *self._lone_where_args)
+                if self._step_one:
+                    mean, std = self._lone.step_one(self._lone_w, self.cache, s.slot, s.pos,
+                                                    s.gapped)
+                else:
+                    self._lone_where_np[:] = (s.slot, s.pos, s.gapped)
+                    mean, std = self._lone.step(self._lone_w, self.cache,
+                                                *self._lone_where_args)
                 self._commit(streams, extend, tokens, mean, std, results, new_pos=None)
             elif extend:
                 # One conversion for slot, position and gap flag (a step is ~150 small
