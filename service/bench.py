@@ -21,9 +21,9 @@ the batched step of both caches taking turns tick by tick (a ratio under the sam
 conditions), and the bfloat16 cache's own ``batched_step`` figures. ``rebuild``: the
 one-stream call that rebuilds a full window (the latency spike of each window cycle; files
 with ``extend`` re-encode only the latest samples after the cached prefix).
-``--compare-model`` runs the batched step of another model file (e.g.
-one exported before ``extend`` or before the strided cache layout) taking turns with the
-model's, tick by tick, and the rebuild of both: ratios under the same conditions.
+``--compare-model`` runs the batched step of another model file (e.g. one exported before
+``extend`` or before the strided cache layout) taking turns with the model's, tick by tick,
+and the rebuild of both: ratios under the same conditions.
 
 The experiment is ``--instance`` of ``--test-set`` (SPEC 4 file; it must have at least
 ``--steps`` samples), or, without a set, one simulated instance of the nominal plant.
@@ -146,8 +146,9 @@ def _timed_ticks(engine, tokens: np.ndarray, lengths: np.ndarray, ticks: int):
 
 def batched_ab(engines: dict, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dict:
     """The batched step of each engine (a float32 and a bfloat16 cache of one model, or two
-    model files) on the same streams (the mixed phases of ``batched_cost``, rebuilds included), the
-    engines taking turns tick by tick: a ratio measured under the same conditions."""
+    model files) on the same streams (the mixed phases of ``batched_cost``, rebuilds
+    included), the engines taking turns tick by tick: a ratio measured under the same
+    conditions."""
     tokens = np.concatenate([u, y], axis=1)
     first = next(iter(engines.values()))
     out = {}

@@ -143,15 +143,17 @@ class ClassEKFParticleFilter(ClassParticleFilter):
     state (a Rao-Blackwellised particle filter, with the state's Gaussian marginalised by
     the EKF instead of sampled).
 
-    The bootstrap filter above samples the process noise, so its weights carry that noise
-    too and it resamples (losing parameter diversity) more often than the parameters alone
-    call for; here a particle's weight is its EKF's predictive likelihood
-    ``N(y[k]; P2[k|k-1], P22[k|k-1] + R)``, the evidence for its parameters. The state part
-    is exact up to the EKF's linearisation (the oracle EKF, which is this filter with one
-    particle at the true parameters, reaches X2 RMSE 1.3). Each particle's EKF starts from
-    x_s with the prior's variance ``(x0_spread x_s)^2 / 3`` (uniform prior, moment-matched),
-    or ``p0_diag``; the Jacobian of the RK4 step is taken by complex step (exact to rounding,
-    like the oracle EKF's automatic one). The output is the mixture's mean and std.
+    Why: the bootstrap filter above samples the process noise, so its weights carry that
+    noise too; here a particle's weight is its EKF's predictive likelihood
+    ``N(y[k]; P2[k|k-1], P22[k|k-1] + R)``, the evidence for its parameters alone. The state
+    part is exact up to the EKF's linearisation (the oracle EKF, which is this filter with
+    one particle at the true parameters, reaches X2 RMSE 1.3). Each particle's EKF starts
+    from x_s with the prior's variance ``(x0_spread x_s)^2 / 3`` (uniform prior,
+    moment-matched), or ``p0_diag``; the Jacobian of the RK4 step is taken by complex step
+    (exact to rounding, like the oracle EKF's automatic one). The output is the mixture's
+    mean and std. Unlike the bootstrap filter it does not weight out estimates outside the
+    physical range. Measured (README): better than the bootstrap filter on some plants,
+    worse on whole sets.
     """
 
     name = "class_ekf_pf"

@@ -155,11 +155,10 @@ class CausalSelfAttention(nn.Module):
         """T new tokens per stream at positions start..start+T-1, after the keys and values
         the cache already holds at 0..start-1 of each slot.
 
-        x (B, T, d); cache (2, S, H, n_ctx, dh) as in ``step``; slots (B,) long (and as a
-        list); mask
-        (T, start + T) additive: token i attends to positions 0..start+i. What ``forward``
-        computes for those positions of the whole window, without recomputing the first
-        ``start``.
+        x (B, T, d); cache (2, S, H, n_ctx, dh) as in ``step``; slots (B,) long, and the
+        same as a list; mask (T, start + T) additive: token i attends to positions
+        0..start+i. What ``forward`` computes for those positions of the whole window,
+        without recomputing the first ``start``.
         """
         B, T, C = x.shape
         q, k, v = self._heads(x)  # (B, H, T, dh)
