@@ -29,18 +29,29 @@ def run(filt, u, y):
     return np.array([e.x_hat for e in out]), np.array([e.x_std for e in out])
 
 
-@pytest.fixture(scope="module")
-def pf_estimates(data):
-    est = [run(ClassParticleFilter(N_PART, seed=i), data["u"][i], data["y"][i])
-           for i in range(N_INST)]
+def run_all(make, data):
+    """Every instance through a fresh filter ``make(i)``: x_hat, x_std (N_INST, T, 2)."""
+    est = [run(make(i), data["u"][i], data["y"][i]) for i in range(N_INST)]
     return np.stack([e[0] for e in est]), np.stack([e[1] for e in est])
 
 
-def test_beats_the_nominal_ekf_on_x1(data, pf_estimates):
+def rmse(x_hat, data):
+    return np.sqrt(((x_hat - data["x"]) ** 2).mean(axis=(0, 1)))
+
+
+@pytest.fixture(scope="module")
+def pf_estimates(data):
+    return run_all(lambda i: ClassParticleFilter(N_PART, seed=i), data)
+
+
+@pytest.fixture(scope="module")
+def nominal_rmse(data):
+    return rmse(run_all(lambda i: EKF(None), data)[0], data)
+
+
+def test_beats_the_nominal_ekf_on_x1(data, pf_estimates, nominal_rmse):
     x_hat, _ = pf_estimates
-    nominal = np.stack([run(EKF(None), data["u"][i], data["y"][i])[0] for i in range(N_INST)])
-    rmse_pf = np.sqrt(((x_hat - data["x"]) ** 2).mean(axis=(0, 1)))
-    rmse_n = np.sqrt(((nominal - data["x"]) ** 2).mean(axis=(0, 1)))
+    rmse_pf, rmse_n = rmse(x_hat, data), nominal_rmse
     assert rmse_pf[0] < 0.8 * rmse_n[0], (rmse_pf, rmse_n)
     assert rmse_pf[1] < np.sqrt(2.0)  # a denoiser of y at least
 
@@ -83,7 +94,17 @@ def test_reset_replays_and_seeds_differ(data):
 
 
 def _snapshot(pf):
-    return pf.k, pf.x.copy(), pf.p.copy(), pf.logw.copy(), pf.rng.bit_generator.state
+    """Everything a step may change: k, the RNG state and the particle arrays (with the
+    EKF filter's covariances)."""
+    arrays = [pf.x, pf.p, pf.logw] + ([pf.P] if hasattr(pf, "P") else [])
+    return pf.k, pf.rng.bit_generator.state, [a.copy() for a in arrays]
+
+
+def _assert_unchanged(pf, before):
+    after = _snapshot(pf)
+    assert before[:2] == after[:2]
+    for a, b in zip(before[2], after[2], strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize(
@@ -101,10 +122,7 @@ def test_bad_input_raises_and_leaves_filter_unchanged(u, y, match):
     before = _snapshot(pf)
     with pytest.raises(ValueError, match=match):
         pf.step(u, y)
-    after = _snapshot(pf)
-    assert before[0] == after[0] and before[4] == after[4]
-    for a, b in zip(before[1:4], after[1:4], strict=True):
-        np.testing.assert_array_equal(a, b)
+    _assert_unchanged(pf, before)
 
 
 def test_no_particle_in_range_raises_and_leaves_filter_unchanged():
@@ -113,10 +131,7 @@ def test_no_particle_in_range_raises_and_leaves_filter_unchanged():
     before = _snapshot(pf)
     with pytest.raises(FloatingPointError, match="no particle"):
         pf.step([191.7, 215.9], [50.0])
-    after = _snapshot(pf)
-    assert before[0] == after[0] and before[4] == after[4]
-    for a, b in zip(before[1:4], after[1:4], strict=True):
-        np.testing.assert_array_equal(a, b)
+    _assert_unchanged(pf, before)
 
 
 def test_ekf_pf_of_a_one_plant_class_is_that_plants_ekf(data):
@@ -131,19 +146,10 @@ def test_ekf_pf_of_a_one_plant_class_is_that_plants_ekf(data):
     np.testing.assert_allclose(a_s, b_s, atol=1e-9, rtol=1e-9)
 
 
-@pytest.fixture(scope="module")
-def ekf_pf_estimates(data):
-    est = [run(ClassEKFParticleFilter(1000, seed=i), data["u"][i], data["y"][i])
-           for i in range(N_INST)]
-    return np.stack([e[0] for e in est]), np.stack([e[1] for e in est])
-
-
-def test_ekf_pf_beats_the_nominal_ekf_and_its_std_is_honest(data, ekf_pf_estimates):
-    x_hat, x_std = ekf_pf_estimates
-    nominal = np.stack([run(EKF(None), data["u"][i], data["y"][i])[0] for i in range(N_INST)])
-    rmse = np.sqrt(((x_hat - data["x"]) ** 2).mean(axis=(0, 1)))
-    rmse_n = np.sqrt(((nominal - data["x"]) ** 2).mean(axis=(0, 1)))
-    assert rmse[0] < 0.8 * rmse_n[0] and rmse[1] < np.sqrt(2.0), (rmse, rmse_n)
+def test_ekf_pf_beats_the_nominal_ekf_and_its_std_is_honest(data, nominal_rmse):
+    x_hat, x_std = run_all(lambda i: ClassEKFParticleFilter(1000, seed=i), data)
+    rmse_pf, rmse_n = rmse(x_hat, data), nominal_rmse
+    assert rmse_pf[0] < 0.8 * rmse_n[0] and rmse_pf[1] < np.sqrt(2.0), (rmse_pf, rmse_n)
     z = ((x_hat - data["x"]) / x_std)[:, 20:].reshape(-1, 2)
     rms = np.sqrt((z**2).mean(axis=0))
     assert np.all((rms > 0.5) & (rms < 2.5)), rms
@@ -155,10 +161,7 @@ def test_ekf_pf_beats_the_nominal_ekf_and_its_std_is_honest(data, ekf_pf_estimat
 def test_ekf_pf_bad_input_raises_and_leaves_filter_unchanged():
     pf = ClassEKFParticleFilter(300, seed=2)
     pf.step([191.7, 215.9], [50.0])
-    before = pf.k, pf.x.copy(), pf.P.copy(), pf.p.copy(), pf.rng.bit_generator.state
+    before = _snapshot(pf)
     with pytest.raises(ValueError, match="y must be finite"):
         pf.step([191.7, 215.9], [np.nan])
-    after = pf.k, pf.x.copy(), pf.P.copy(), pf.p.copy(), pf.rng.bit_generator.state
-    assert before[0] == after[0] and before[4] == after[4]
-    for a, b in zip(before[1:4], after[1:4], strict=True):
-        np.testing.assert_array_equal(a, b)
+    _assert_unchanged(pf, before)
