@@ -16,6 +16,8 @@ from service.filters.meta import (
     MetaFilterEngine,
 )
 from training.export import export_untrained
+from training.model import PRESETS, StepGELU
+from training.model import MetaFilter as MetaFilterModule
 from training.simulate import sample_instances
 
 # A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
@@ -83,6 +85,18 @@ def windows(T: int, n_ctx: int, anchor: int) -> list[tuple[list[int], int | None
         prefix = list(range(anchor)) if gapped else []
         out.append((prefix + list(range(start, k + 1)), anchor if gapped else None))
     return out
+
+
+def test_streaming_gelu_is_gelu_and_stays_out_of_checkpoints():
+    # The streaming step's GELU (elementwise ops on 0-dim constants) against torch's fused
+    # exact GELU, over the range where GELU is neither ~0 nor ~x; float32 rounding apart.
+    x = torch.linspace(-10.0, 10.0, 20001)
+    assert (StepGELU()(x) - torch.nn.functional.gelu(x)).abs().max() < 4e-6
+    # Its constants are not weights: checkpoints (state dicts) neither carry nor need them.
+    model = MetaFilterModule(PRESETS["tiny"])
+    assert not [k for k in model.state_dict() if "step_gelu" in k]
+    # two constants in each block's MLP (2 blocks) and in the variance head
+    assert len([k for k, _ in model.named_buffers() if "step_gelu" in k]) == 2 * 3
 
 
 def test_exported_model_loads_with_torch_alone(model_path):

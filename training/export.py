@@ -173,7 +173,12 @@ def reexport(src: str | os.PathLike, path: str | os.PathLike) -> dict:
     meta = json.loads(extra["meta.json"])
     cfg = ModelConfig(**meta["config"])
     model = MetaFilter(cfg)
-    model.load_state_dict(scripted.state_dict())
+    # A scripted module's state dict also holds the buffers kept out of checkpoints (the
+    # streaming GELU's constants): today's model makes its own.
+    own = set(model.state_dict())
+    transient = {name for name, _ in model.named_buffers()} - own
+    model.load_state_dict({k: v for k, v in scripted.state_dict().items()
+                           if k not in transient})
     export(model, cfg, path, meta["training"])
     return meta["training"]
 

@@ -69,11 +69,23 @@ PRESETS: dict[str, ModelConfig] = {
 }
 
 
-def gelu_erf(x: torch.Tensor) -> torch.Tensor:
-    """GELU in its exact (erf) form, written as elementwise ops. The same function as
-    ``F.gelu``; in the TorchScript streaming step (one token) it measured faster than the
-    fused CPU kernel on this project's machine, where per-op overhead dominates."""
-    return x * (0.5 + 0.5 * torch.erf(x * 0.7071067811865476))
+class StepGELU(nn.Module):
+    """GELU in its exact (erf) form, written as elementwise ops, for the streaming step. The
+    same function as ``F.gelu``; in the TorchScript step of one token it measured faster than
+    the fused CPU kernel on this project's machine, where per-op overhead dominates. Its
+    constants are 0-dim tensors (frozen into the exported graph), not Python numbers: an op
+    with a Python number first converts it into a tensor (an extra ``_to_copy``), which made
+    ``x * 0.5`` cost 2.2 us against 0.9 us for ``x * c_half`` (one thread, measured here).
+    Buffers outside the state dict: checkpoints do not carry them."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("c_half", torch.tensor(0.5), persistent=False)
+        self.register_buffer("c_rsqrt2", torch.tensor(0.7071067811865476), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # constant first: ``x * c`` still converted c in the frozen graph, ``c * x`` did not
+        return x * (self.c_half + self.c_half * torch.erf(self.c_rsqrt2 * x))
 
 
 class CausalSelfAttention(nn.Module):
@@ -82,6 +94,7 @@ class CausalSelfAttention(nn.Module):
         assert cfg.d_model % cfg.n_head == 0
         self.n_head = cfg.n_head
         self.d_head = cfg.d_model // cfg.n_head
+        self.d_model = cfg.d_model
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         self.dropout = cfg.dropout
@@ -142,11 +155,16 @@ class CausalSelfAttention(nn.Module):
                  pos: int) -> torch.Tensor:
         """``step`` for one stream, its place given as plain ints: x (1, d), writes the new
         key and value at ``[:, slot, :, pos]`` and attends to positions 0..pos of the slot."""
-        C = x.shape[1]
-        qkv = self.qkv(x).to(cache.dtype)
-        q = qkv[:, :C].view(1, self.n_head, 1, self.d_head)
-        cache[:, slot, :, pos] = qkv[0, C:].view(2, self.n_head, self.d_head)
-        kv = cache[:, slot:slot + 1, :, :pos + 1]  # (2, 1, H, pos + 1, dh), a view
+        # Views taken with select/narrow, one op per dimension that changes (an indexing
+        # expression adds a slice op per ``:``): a lone stream's step is mostly per-op
+        # overhead. Attention stays 4-d: 3-d inputs took SDPA's slower generic path (29 us
+        # against 13 us a layer, measured here).
+        C = self.d_model
+        qkv = self.qkv(x).to(cache.dtype)[0]  # (3C,)
+        q = qkv.narrow(0, 0, C).view(1, self.n_head, 1, self.d_head)
+        cache.select(1, slot).select(2, pos).copy_(
+            qkv.narrow(0, C, 2 * C).view(2, self.n_head, self.d_head))
+        kv = cache.narrow(1, slot, 1).narrow(3, 0, pos + 1)  # (2, 1, H, pos + 1, dh), a view
         y = F.scaled_dot_product_attention(q, kv[0], kv[1])
         return self.proj(y.reshape(1, C).to(x.dtype))
 
@@ -177,12 +195,13 @@ class MLP(nn.Module):
         self.fc = nn.Linear(cfg.d_model, 4 * cfg.d_model)
         self.proj = nn.Linear(4 * cfg.d_model, cfg.d_model)
         self.drop = nn.Dropout(cfg.dropout)
+        self.step_gelu = StepGELU()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.drop(self.proj(F.gelu(self.fc(x))))
 
     def step(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj(gelu_erf(self.fc(x)))  # eval only: no dropout
+        return self.proj(self.step_gelu(self.fc(x)))  # eval only: no dropout
 
 
 class Block(nn.Module):
@@ -242,6 +261,7 @@ class MetaFilter(nn.Module):
             self.param_head = nn.Linear(cfg.d_model, cfg.n_aux)
         self.var_head = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.GELU(),
                                       nn.Linear(cfg.d_model, cfg.n_x))
+        self.step_gelu = StepGELU()  # the variance head's GELU in the streaming step
         self.register_buffer("in_mean", torch.zeros(n_in))
         self.register_buffer("in_std", torch.ones(n_in))
         self.register_buffer("x_mean", torch.zeros(cfg.n_x))
@@ -302,7 +322,7 @@ class MetaFilter(nn.Module):
         h = self.ln_f(h)
         t = (self.head(h) + z @ self.skip.t()) * self.x_std + self.x_mean
         if streaming:
-            v = self.var_head[2](gelu_erf(self.var_head[0](h)))
+            v = self.var_head[2](self.step_gelu(self.var_head[0](h)))
         else:
             v = self.var_head(h.detach())
         return self._physical(t), v.clamp(-12.0, 8.0)
@@ -337,7 +357,9 @@ class MetaFilter(nn.Module):
         return h, kv
 
     def _std(self, log_var: torch.Tensor) -> torch.Tensor:
-        return torch.exp(0.5 * log_var) * self.x_std
+        # sqrt(exp(.)) rather than exp(0.5 * .): no Python number to convert (see StepGELU);
+        # log_var is clamped to [-12, 8], so exp cannot overflow
+        return torch.exp(log_var).sqrt() * self.x_std
 
     # -- raw interface (exported) ----------------------------------------------------------
     def forward(self, w: torch.Tensor, gap_at: torch.Tensor | None = None):
