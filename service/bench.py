@@ -14,7 +14,8 @@ session-step is the total time over B x ticks, rebuilds included (one window re-
 stream every ``n_ctx - anchor - keep + 1`` samples), and, apart, the same for streams whose
 windows (of different lengths too) have room for every tick (``..._no_rebuild``). Beside it,
 the attention floor (``attention_floor_us``): ``scaled_dot_product_attention`` alone for one
-query per stream over a contiguous cache as long as the streams' mean window, every layer.
+query per stream over a contiguous cache as long as the streams' mean window, every layer,
+in the engine's cache dtype.
 ``kv_cache_bf16``: the same model with its KV cache in bfloat16 (``EVAP_KV_CACHE``): how far
 its estimates are from the float32 cache's (which equal ``forward``) over the experiment,
 the batched step of both caches taking turns tick by tick (a ratio under the same
@@ -218,12 +219,16 @@ def batched_report(engine, model: str, exp: dict) -> dict:
 
 def attention_floor(engine, B: int, n_keys: int, reps: int = 20) -> float:
     """us per session-step of SDPA alone, one query per stream, every layer, over a
-    contiguous fp32 cache of ``n_keys`` positions."""
+    contiguous cache of ``n_keys`` positions in the engine's cache dtype (float32, or
+    bfloat16 for ``kv_bf16``). Every layer has its own keys and values, as in the engine: at
+    B = 256 they are 100-200 MB, read from memory at every step (one layer's alone would
+    stay in the last-level cache and read faster than the engine ever can)."""
     cfg = engine.meta["config"]
     H, dh = cfg["n_head"], cfg["d_model"] // cfg["n_head"]
+    dtype = torch.bfloat16 if engine.kv_bf16 else torch.float32
     g = torch.Generator().manual_seed(0)
-    q = torch.randn(B, H, 1, dh, generator=g)
-    kv = torch.randn(cfg["n_layer"], 2, B, H, n_keys, dh, generator=g)
+    q = torch.randn(B, H, 1, dh, generator=g).to(dtype)
+    kv = torch.randn(cfg["n_layer"], 2, B, H, n_keys, dh, generator=g).to(dtype)
     with torch.inference_mode():
         for layer in range(cfg["n_layer"]):  # warm-up
             F.scaled_dot_product_attention(q, kv[layer, 0], kv[layer, 1])

@@ -100,6 +100,7 @@ class ZenohBridge:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._inbox: collections.deque[tuple[str, bytes]] = collections.deque()
         self._drain_due = False
+        self._lend_due = False  # a lend to the publisher thread is scheduled
 
     @property
     def up(self) -> bool:
@@ -194,6 +195,15 @@ class ZenohBridge:
             return None
 
     def publish_estimate(self, s: Session, est: Estimate) -> None:
-        """Event loop: queue ``est`` of ``s`` for ``evap/<id>/x_hat``."""
+        """Event loop: queue ``est`` of ``s`` for ``evap/<id>/x_hat``; once the loop has
+        finished what it is doing (a round's estimates), lend the publisher thread its time."""
         if self.publications is not None and self.session is not None:
             self.publications.estimate(s, est)
+            if not self._lend_due:
+                self._lend_due = True
+                self._loop.call_soon(self._lend)
+
+    def _lend(self) -> None:
+        self._lend_due = False
+        if self.publications is not None:
+            self.publications.lend()

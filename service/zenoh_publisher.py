@@ -19,6 +19,15 @@ fifth of the event loop's samples in ``put`` under a Zenoh burst.
 - ``evap_zenoh_published_total{topic}`` counts the messages handed to Zenoh (``put``
   returned), not the calls; the thread adds its count each time its queue runs empty and at
   least every ``SWEEP_S``.
+- The event loop lends the thread its time (:meth:`Publications.lend`): after the loop has
+  queued estimates it waits, with the GIL released, until the thread has emptied its queue,
+  ``LEND_MAX_S`` at most. Why: ``put`` releases the GIL, so a thread that puts while the loop
+  is busy gets the GIL back only when the loop lets go of it (at its next wait on the network,
+  or when the interpreter forces a switch, every 5 ms): about one put per turn, and under a
+  burst the queue grew to thousands of estimates behind the loop. While the loop waits, the
+  puts run back to back. A wait that times out means the network is congested (``put``
+  blocks): the loop then stops waiting until the thread has caught up, so a stalled
+  subscriber costs the loop ``LEND_MAX_S`` once, never a stall of its own.
 """
 
 from __future__ import annotations
@@ -43,6 +52,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("evap.zenoh")
 
 SWEEP_S = 1.0  # how often the publishers of closed sessions are undeclared
+LEND_MAX_S = 0.02  # the longest the event loop waits for the publisher thread (lend)
 MAX_LOSS_RECORDS = 4096  # sessions with unreported losses at most (bounded memory)
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -90,6 +100,8 @@ class Publications:
         self._maxsize = maxsize
         self._wake = threading.Event()
         self._sleeping = False  # the thread is (about to be) waiting on _wake
+        self._emptied = threading.Event()  # set by the thread each time its queue runs empty
+        self._congested = False  # a lend timed out; cleared once the queue runs empty
         self._closing = False
         self._losses: dict[tuple[str, str], Loss] = {}  # (session id, reason) -> Loss
         self._lock = threading.Lock()  # guards _losses (written from any thread)
@@ -146,12 +158,25 @@ class Publications:
         if self._sleeping:
             self._wake.set()
 
+    def lend(self, max_s: float = LEND_MAX_S) -> None:
+        """The event loop's thread, after queueing: wait (GIL released) until the publisher
+        thread has emptied the queue, ``max_s`` at most (see the module docstring)."""
+        if not self._queue or self._congested:
+            return
+        self._emptied.clear()  # cleared, then the thread woken: it sets it once empty again
+        if self._sleeping:
+            self._wake.set()
+        if not self._emptied.wait(max_s):
+            self._congested = True  # put is blocking: no more waiting until it caught up
+
     # --- publisher thread -------------------------------------------------------------------
     def _run(self) -> None:
         due = time.monotonic() + SWEEP_S  # the next housekeeping: loss reports, sweep
         pending = self._queue
         while True:
             if not pending:
+                self._congested = False
+                self._emptied.set()
                 self._count_published()
                 if self._closing:
                     break

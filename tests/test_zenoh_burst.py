@@ -40,10 +40,11 @@ def data():
     return experiments(N_SESSIONS, T, seed=21)
 
 
-def burst(server, data, stall_s: float = STALL_S) -> tuple[list[str], dict, dict]:
+def burst(server, data, stall_s: float = STALL_S) -> tuple[list[str], dict, dict, float]:
     """Fresh EKF sessions over REST, every sample published at once by a peer whose
     subscriber stalls ``stall_s`` meanwhile; returns the ids and, per session, the estimates
-    and the error messages that came back (in arrival order)."""
+    and the error messages that came back (in arrival order), and the slowest answer to
+    ``GET /healthz`` during the stall [s]."""
     conf = zenoh_config([server.zenoh_endpoint])
     conf.insert_json5("transport/link/tcp/so_rcvbuf", "4096")
     with zenoh.open(conf) as z, httpx.Client(base_url=server.url, timeout=30.0) as http:
@@ -73,7 +74,14 @@ def burst(server, data, stall_s: float = STALL_S) -> tuple[list[str], dict, dict
             for i, pub in enumerate(pubs):
                 pub.put(json.dumps({"u": data["u"][i, k].tolist(),
                                     "y": data["y"][i, k].tolist()}))
-        time.sleep(stall_s)  # the subscriber stalls meanwhile: the link congests
+        # The subscriber stalls meanwhile: the link congests. The service must stay
+        # responsive (its event loop never waits on the congested network for long).
+        slowest, end = 0.0, time.monotonic() + stall_s
+        while time.monotonic() < end:
+            t0 = time.monotonic()
+            http.get("/healthz").raise_for_status()
+            slowest = max(slowest, time.monotonic() - t0)
+            time.sleep(0.05)
         release.set()
         estimates: dict[str, list] = {sid: [] for sid in ids}
         errors: dict[str, list] = {sid: [] for sid in ids}
@@ -89,7 +97,7 @@ def burst(server, data, stall_s: float = STALL_S) -> tuple[list[str], dict, dict
             sub.undeclare()
         for sid in [probe, *ids]:
             http.delete(f"/sessions/{sid}")
-    return ids, estimates, errors
+    return ids, estimates, errors, slowest
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +107,9 @@ def congested(serve, zenoh_file):
 
 @pytest.mark.parametrize("run", range(3))
 def test_burst_into_a_congested_link_loses_nothing(congested, data, run):
-    ids, estimates, errors = burst(congested, data)
+    ids, estimates, errors, slowest = burst(congested, data)
+    # A loop blocked on the congested link would answer only after the 2 s stall.
+    assert slowest < 0.5, f"/healthz took {slowest:.2f} s while the link was congested"
     assert {sid: len(e) for sid, e in estimates.items()} == dict.fromkeys(ids, T)
     assert all(e == [] for e in errors.values())
     for sid in ids:
@@ -118,7 +128,7 @@ def small_queue(serve, zenoh_file):
 
 
 def test_what_cannot_be_queued_is_reported_per_session(small_queue, data):
-    ids, estimates, errors = burst(small_queue, data)
+    ids, estimates, errors, _ = burst(small_queue, data)
     received = sum(len(e) for e in estimates.values())
     assert received < N_SESSIONS * T  # the queues did overflow: the test can fail
     for sid in ids:
