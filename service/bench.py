@@ -14,8 +14,10 @@ session-step is the total time over B x ticks, rebuilds included (one window re-
 stream every ``n_ctx - anchor - keep + 1`` samples), and, apart, the same for streams whose
 windows (of different lengths too) have room for every tick (``..._no_rebuild``). Beside it,
 the attention floor (``attention_floor_us``): ``scaled_dot_product_attention`` alone for one
-query per stream over a contiguous cache as long as the streams' mean window, every layer,
-in the engine's cache dtype.
+query per stream over a cache laid out as the engine's, the streams' mean window read, every
+layer, in the engine's cache dtype; ``attention_floor_shared_kv_us`` the same with one key and
+value head shared by the query heads (what a model retrained that way would read). The
+machine's one-core memory read rate is ``machine.memory_read_gb_s``.
 ``kv_cache_bf16``: the same model with its KV cache in bfloat16 (``EVAP_KV_CACHE``): how far
 its estimates are from the float32 cache's (which equal ``forward``) over the experiment,
 the batched step of both caches taking turns tick by tick (a ratio under the same
@@ -112,7 +114,9 @@ def batched_cost(engine, u: np.ndarray, y: np.ndarray, sizes=BATCH_SIZES) -> dic
                        "call_us_p50": float(np.percentile(calls, 50)),
                        "call_us_p99": float(np.percentile(calls, 99)), "ticks": ticks,
                        "mean_window": mean_window,
-                       "attention_floor_us": attention_floor(engine, B, round(mean_window))}
+                       "attention_floor_us": attention_floor(engine, B, round(mean_window)),
+                       "attention_floor_shared_kv_us": attention_floor(
+                           engine, B, round(mean_window), kv_heads=1)}
     return out
 
 
@@ -217,18 +221,26 @@ def batched_report(engine, model: str, exp: dict) -> dict:
             "rebuild": rebuild_cost(engine, exp["u"], exp["y"])}
 
 
-def attention_floor(engine, B: int, n_keys: int, reps: int = 20) -> float:
-    """us per session-step of SDPA alone, one query per stream, every layer, over a
-    contiguous cache of ``n_keys`` positions in the engine's cache dtype (float32, or
-    bfloat16 for ``kv_bf16``). Every layer has its own keys and values, as in the engine: at
-    B = 256 they are 100-200 MB, read from memory at every step (one layer's alone would
-    stay in the last-level cache and read faster than the engine ever can)."""
+def attention_floor(engine, B: int, n_keys: int, reps: int = 20, kv_heads: int | None = None
+                    ) -> float:
+    """us per session-step of SDPA alone, one query per stream, every layer, over a cache
+    laid out as the engine's (``n_ctx`` positions a slot, the first ``n_keys`` read: a
+    strided view) in the engine's cache dtype (float32, or bfloat16 for ``kv_bf16``). Every
+    layer has its own keys and values, as in the engine: at B = 256 they are 100-260 MB,
+    read from memory at every step (one layer's alone would stay in the last-level cache
+    and read faster than the engine ever can).
+
+    ``kv_heads``: that many key/value heads shared by the query heads (a model that shares
+    them, not the shipped one): what fewer bytes per position would give; the queries of
+    one key/value head are then rows of one attention."""
     cfg = engine.meta["config"]
     H, dh = cfg["n_head"], cfg["d_model"] // cfg["n_head"]
+    hkv = kv_heads or H
     dtype = torch.bfloat16 if engine.kv_bf16 else torch.float32
     g = torch.Generator().manual_seed(0)
-    q = torch.randn(B, H, 1, dh, generator=g).to(dtype)
-    kv = torch.randn(cfg["n_layer"], 2, B, H, n_keys, dh, generator=g).to(dtype)
+    q = torch.randn(B, hkv, H // hkv, dh, generator=g).to(dtype)
+    cache = torch.randn(cfg["n_layer"], 2, B, hkv, engine.n_ctx, dh, generator=g).to(dtype)
+    kv = cache[:, :, :, :, :n_keys]
     with torch.inference_mode():
         for layer in range(cfg["n_layer"]):  # warm-up
             F.scaled_dot_product_attention(q, kv[layer, 0], kv[layer, 1])
@@ -237,6 +249,18 @@ def attention_floor(engine, B: int, n_keys: int, reps: int = 20) -> float:
             for layer in range(cfg["n_layer"]):
                 F.scaled_dot_product_attention(q, kv[layer, 0], kv[layer, 1])
     return (time.perf_counter_ns() - t0) * 1e-3 / (reps * B)
+
+
+def memory_read_gb_s(n_bytes: int = 256 * 2**20, reps: int = 3) -> float:
+    """What one core reads from memory here: ``torch.sum`` over ``n_bytes`` of float32, the
+    best of ``reps`` [GB/s] (the bound of a step that reads every stream's cache)."""
+    x = torch.ones(n_bytes // 4)
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter_ns()
+        x.sum()
+        best = min(best, time.perf_counter_ns() - t0)
+    return n_bytes / best
 
 
 def summary(ms: np.ndarray) -> dict:
@@ -272,7 +296,8 @@ def main() -> None:
     out = {
         "steps": args.steps, "model": args.model, "n_ctx": engine.n_ctx,
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "torch_threads": torch.get_num_threads()},
+                    "torch_threads": torch.get_num_threads(),
+                    "memory_read_gb_s": memory_read_gb_s()},
         "latency_ms": results,
     }
     if "meta_filter_full_window" in results:
