@@ -75,7 +75,7 @@ class StepGELU(nn.Module):
     the fused CPU kernel on this project's machine, where per-op overhead dominates. Its
     constants are 0-dim tensors (frozen into the exported graph), not Python numbers: an op
     with a Python number first converts it into a tensor (an extra ``_to_copy``), which made
-    ``x * 0.5`` cost 2.2 us against 0.9 us for ``x * c_half`` (one thread, measured here).
+    ``x * 0.5`` cost 2.2 us against 0.9 us for ``c_half * x`` (one thread, measured here).
     Buffers outside the state dict: checkpoints do not carry them."""
 
     def __init__(self):
