@@ -62,6 +62,44 @@ class Queued(Protocol):
     def closed_error(self) -> EvapError: ...
 
 
+class Outcome(Protocol):
+    """Where a job's result goes: an :class:`asyncio.Future` (a caller that awaits it, HTTP)
+    or a :class:`Reported` (a caller that only wants to hear of a failure, Zenoh)."""
+
+    def done(self) -> bool: ...
+
+    def set_result(self, result: list[Estimate]) -> None: ...
+
+    def set_exception(self, exc: BaseException) -> None: ...
+
+
+class Reported:
+    """A job's outcome that nobody awaits: a failure is handed to ``on_error`` at once, a
+    success is only marked done. Lighter than a future with a done callback, which the loop
+    runs later as a callback of its own: under an EKF burst over Zenoh, resolving those
+    futures took about a tenth of the event loop's samples (py-spy)."""
+
+    __slots__ = ("_done", "_on_error")
+
+    def __init__(self, on_error: Callable[[BaseException], None]):
+        self._done = False
+        self._on_error = on_error
+
+    def done(self) -> bool:
+        return self._done
+
+    def set_result(self, result: list[Estimate]) -> None:
+        self._done = True
+
+    def set_exception(self, exc: BaseException) -> None:
+        if not self._done:
+            self._done = True
+            try:
+                self._on_error(exc)
+            except Exception:  # a failed report must not stop the round that failed the job
+                log.exception("reporting a failed job failed")
+
+
 @dataclass(eq=False)
 class Job:
     """The samples of one request, ``U`` (n, 2) and ``Y`` (n, 1); ``future`` resolves to the
@@ -71,7 +109,7 @@ class Job:
     U: np.ndarray
     Y: np.ndarray
     transport: str
-    future: asyncio.Future
+    future: Outcome
     arrived: float = field(default_factory=time.monotonic)
     taken: int = 0  # samples handed to a round so far
     estimates: list[Estimate] = field(default_factory=list)

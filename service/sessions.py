@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from service.backends import Backend, Backends
-from service.batching import Job, MicroBatcher
+from service.batching import Job, MicroBatcher, Outcome
 from service.errors import (
     BackloggedError,
     BatchTooLargeError,
@@ -296,8 +296,10 @@ class SessionStore:
         return s if s is not None else self.create(session_id=sid)
 
     # --- samples ------------------------------------------------------------------------
-    def submit(self, s: Session, U: np.ndarray, Y: np.ndarray, transport: str) -> Job:
-        """Queue samples ``U`` (n, 2), ``Y`` (n, 1) on ``s`` in arrival order; returns the job."""
+    def submit(self, s: Session, U: np.ndarray, Y: np.ndarray, transport: str,
+               outcome: Outcome | None = None) -> Job:
+        """Queue samples ``U`` (n, 2), ``Y`` (n, 1) on ``s`` in arrival order; returns the job,
+        whose ``future`` is ``outcome`` or, by default, a new asyncio future to await."""
         if s.closed:
             raise s.closed_error()
         n = len(U)
@@ -307,7 +309,8 @@ class SessionStore:
         if s.pending + n > self.settings.max_pending:
             raise BackloggedError(f"session {s.id!r} has {s.pending} samples queued; at most "
                              f"{self.settings.max_pending} (EVAP_MAX_PENDING)")
-        job = Job(s, U, Y, transport, asyncio.get_running_loop().create_future())
+        job = Job(s, U, Y, transport,
+                  outcome if outcome is not None else asyncio.get_running_loop().create_future())
         s.queue.append(job)
         s.pending += n
         s.last_seen, s.last_seen_at = job.arrived, time.time()

@@ -34,6 +34,7 @@ import pydantic_core
 import zenoh
 from pydantic import ValidationError
 
+from service.batching import Reported
 from service.errors import (
     EvapError,
     InvalidInputError,
@@ -169,18 +170,13 @@ class ZenohBridge:
         try:
             U, Y = parse_payload(payload)
             s = self._store.get_or_create(sid)
-            job = self._store.submit(s, U, Y, "zenoh")
+            # Nobody awaits a Zenoh job: a failure is reported as it happens.
+            self._store.submit(s, U, Y, "zenoh", Reported(functools.partial(self._failed, sid)))
         except EvapError as err:
             self._drop(sid, err)
-            return
-        job.future.add_done_callback(functools.partial(self._job_done, sid))
 
-    def _job_done(self, sid: str, fut: asyncio.Future) -> None:
-        if fut.cancelled():
-            return
-        exc = fut.exception()
-        if exc is not None:
-            self._drop(sid, exc if isinstance(exc, EvapError) else EvapError(str(exc)))
+    def _failed(self, sid: str, exc: BaseException) -> None:
+        self._drop(sid, exc if isinstance(exc, EvapError) else EvapError(str(exc)))
 
     def _drop(self, sid: str, err: EvapError) -> None:
         self.metrics.zenoh_dropped.labels(reason=err.kind).inc()
