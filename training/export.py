@@ -34,7 +34,8 @@ def window_scheme(cfg: ModelConfig) -> str:
     return (f"anchored KV cache: samples 0..k while k < n_ctx = {cfg.n_ctx}; when the cache is "
             f"full the window is rebuilt as the stream's first {cfg.anchor} samples, then (gap "
             f"embedding on, forward(w, gap_at={cfg.anchor})) the latest {keep} samples, "
-            "re-encoded in one pass, and streaming continues; so a long stream's window is its "
+            f"encoded in one pass after the first {cfg.anchor}, whose cached keys and values "
+            "are kept (extend), and streaming continues; so a long stream's window is its "
             f"first {cfg.anchor} samples and between {keep} and {cfg.n_ctx - cfg.anchor} of its "
             "latest")
 
