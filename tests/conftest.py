@@ -23,6 +23,10 @@ from benchmarks.harness import free_port, wait_for  # noqa: F401 (tests import t
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSING_MODEL = "/nonexistent/meta_filter.pt"  # EKF-only servers start fast without a model
+# A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
+# key|value, head, d_head), gathered at every step) and before the bfloat16 cache: such files
+# must keep working.
+CACHE_V1 = ROOT / "tests" / "data" / "tiny_cache_v1.pt"
 
 
 @dataclass

@@ -3,18 +3,15 @@ its estimates are from ``forward``, and the service running on it."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import httpx
 import numpy as np
 import pytest
 import torch
+from conftest import CACHE_V1
 
 from service.filters.meta import MetaFilter, MetaFilterEngine
 from training.export import export_untrained
 from training.simulate import sample_instances
-
-CACHE_V1 = Path(__file__).parent / "data" / "tiny_cache_v1.pt"
 
 
 @pytest.fixture(scope="module")

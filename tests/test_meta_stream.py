@@ -3,11 +3,11 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import CACHE_V1
 
 from service.filters.meta import (
     CapacityError,
@@ -19,10 +19,6 @@ from training.export import export_untrained
 from training.model import PRESETS, StepGELU
 from training.model import MetaFilter as MetaFilterModule
 from training.simulate import sample_instances
-
-# A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
-# key|value, head, d_head), gathered at every step): such files must keep working.
-CACHE_V1 = Path(__file__).parent / "data" / "tiny_cache_v1.pt"
 
 
 @pytest.fixture(scope="module", params=[16, 0, "v1"], ids=["anchor16", "anchor0", "cache_v1"])
