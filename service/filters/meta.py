@@ -288,20 +288,20 @@ class MetaFilterEngine:
             if refill:
                 # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
                 slots = torch.from_numpy(np.array([streams[i].slot for i in refill]))
-                latest = [np.vstack([streams[i].recent(self.keep - 1), tokens[i]])
-                          for i in refill]
+                latest = np.stack([np.vstack([streams[i].recent(self.keep - 1), tokens[i]])
+                                   for i in refill])  # (R, keep, 3)
                 if self.rebuild_from_prefix:  # the prefix's keys stay where they are
-                    w = torch.from_numpy(np.stack(latest)).float()
-                    mean, std = self.model.extend(w, self.cache, slots, self.anchor, True)
+                    mean, std = self.model.extend(torch.from_numpy(latest).float(), self.cache,
+                                                  slots, self.anchor, True)
                 elif self.anchor:
-                    w = np.stack([np.vstack([streams[i].prefix, r])
-                                  for i, r in zip(refill, latest, strict=True)])
+                    w = np.concatenate([np.stack([streams[i].prefix for i in refill]), latest],
+                                       axis=1)
                     gap_at = torch.full((len(refill),), self.anchor, dtype=torch.long)
                     mean, std = self.model.prefill(torch.from_numpy(w).float(), self.cache,
                                                    slots, gap_at)
                 else:
-                    w = torch.from_numpy(np.stack(latest)).float()
-                    mean, std = self.model.prefill(w, self.cache, slots)
+                    mean, std = self.model.prefill(torch.from_numpy(latest).float(), self.cache,
+                                                   slots)
                 self._commit(streams, refill, tokens, mean[:, -1], std[:, -1], results,
                              new_pos=self.anchor + self.keep)
         return results
