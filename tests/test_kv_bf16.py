@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import CACHE_V1
+from tolerances import assert_float32_close
 
 from service.filters.meta import MetaFilter, MetaFilterEngine
 from training.export import export_untrained
@@ -71,6 +72,6 @@ def test_the_service_steps_sessions_on_the_bfloat16_cache(serve, model_path, str
         assert r.status_code == 200, r.text
         got = np.array([e["x_hat"] for e in r.json()["estimates"]])
     want = np.array([half.step(w[:2], w[2:]).x_hat for w in stream[:T]])
-    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    assert_float32_close(got, want)
     fp32 = np.array([exact.step(w[:2], w[2:]).x_hat for w in stream[:T]])
     assert np.abs(got - fp32).max() > 1e-5  # the setting took effect

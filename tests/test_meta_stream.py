@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import CACHE_V1
+from tolerances import assert_float32_close
 
 from service.filters.meta import (
     CapacityError,
@@ -56,8 +57,8 @@ def test_extend_equals_forward_on_the_whole_window(tmp_path, streams, after_gap)
         mean, std = m.extend(w[:, start:], cache, slots, start, after_gap)
         if after_gap:  # the gap embedding changes the estimates: the test can fail
             assert (m.forward(w)[0][:, start:] - ref_mean[:, start:]).abs().max() > 1e-3
-    np.testing.assert_allclose(mean.numpy(), ref_mean[:, start:].numpy(), atol=1e-5, rtol=0)
-    np.testing.assert_allclose(std.numpy(), ref_std[:, start:].numpy(), atol=1e-5, rtol=1e-5)
+    assert_float32_close(mean.numpy(), ref_mean[:, start:].numpy())
+    assert_float32_close(std.numpy(), ref_std[:, start:].numpy())
     assert torch.equal(cache[:, :, :, :, :start], prefix)
     with pytest.raises(torch.jit.Error, match="do not fit n_ctx"):
         m.extend(w, m.new_cache(6), slots, 20, False)  # 20 + 50 > n_ctx = 64
@@ -129,8 +130,8 @@ def test_streaming_equals_forward_on_its_window_across_refills(model_path, strea
             plain, _ = engine.forward(w[None, idx])
             gap_matters |= bool(np.abs(plain[0, -1] - ref_mean[0, -1]).max() > 1e-3)
         assert est.k == k
-        np.testing.assert_allclose(est.x_hat, ref_mean[0, -1], atol=1e-5, rtol=0)
-        np.testing.assert_allclose(est.x_std, ref_std[0, -1], atol=1e-5, rtol=1e-5)
+        assert_float32_close(est.x_hat, ref_mean[0, -1])
+        assert_float32_close(est.x_std, ref_std[0, -1])
     assert gap_matters == (engine.anchor > 0)
 
 
@@ -152,7 +153,7 @@ def test_batched_streams_of_different_lengths_equal_each_alone(model_path, strea
         for i, r in zip(rows, res, strict=True):
             got[i].append(r.x_hat)
     for i in range(len(streams)):
-        np.testing.assert_allclose(np.array(got[i]), alone[i], atol=1e-5, rtol=0)
+        assert_float32_close(np.array(got[i]), alone[i])
 
 
 def test_full_window_reference_is_the_papers_sliding_window(model_path, streams):
@@ -163,9 +164,9 @@ def test_full_window_reference_is_the_papers_sliding_window(model_path, streams)
         e_full = full.step(w[k, :2], w[k, 2:])
         e_stream = stream.step(w[k, :2], w[k, 2:])
         ref, _ = engine.forward(w[None, max(0, k - n_ctx + 1):k + 1])
-        np.testing.assert_allclose(e_full.x_hat, ref[0, -1], atol=1e-6)
+        assert_float32_close(e_full.x_hat, ref[0, -1])
         if k < n_ctx:  # both schemes read samples 0..k until the context is full
-            np.testing.assert_allclose(e_stream.x_hat, e_full.x_hat, atol=1e-5)
+            assert_float32_close(e_stream.x_hat, e_full.x_hat)
 
 
 @pytest.mark.parametrize("u, y", [
@@ -187,7 +188,7 @@ def test_bad_sample_is_rejected_and_changes_nothing(model_path, streams, u, y):
     fresh = MetaFilter(engine)
     for k in range(11):
         ref = fresh.step(w[k, :2], w[k, 2:])
-    np.testing.assert_allclose(f.step(w[10, :2], w[10, 2:]).x_hat, ref.x_hat, atol=1e-6)
+    assert_float32_close(f.step(w[10, :2], w[10, 2:]).x_hat, ref.x_hat)
 
 
 def test_a_lone_stream_keeps_its_window_while_the_cache_grows(model_path, streams):
@@ -205,8 +206,8 @@ def test_a_lone_stream_keeps_its_window_while_the_cache_grows(model_path, stream
         est = f.step(w[k, :2], w[k, 2:])
         idx, gap_at = win[k]
         ref_mean, ref_std = engine.forward(w[None, idx], gap_at)
-        np.testing.assert_allclose(est.x_hat, ref_mean[0, -1], atol=1e-5, rtol=0)
-        np.testing.assert_allclose(est.x_std, ref_std[0, -1], atol=1e-5, rtol=1e-5)
+        assert_float32_close(est.x_hat, ref_mean[0, -1])
+        assert_float32_close(est.x_std, ref_std[0, -1])
     assert engine.n_slots == 32
 
 
@@ -232,13 +233,13 @@ def test_restore_leaves_a_stream_where_streaming_would(model_path, streams, n):
     restored = engine.open()
     first = engine.restore([restored], w[None, :n])[0]
     assert first.k == last.k == n - 1
-    np.testing.assert_allclose(first.x_hat, last.x_hat, atol=1e-5, rtol=0)
+    assert_float32_close(first.x_hat, last.x_hat)
     assert (restored.n_seen, restored.pos, restored.gapped) == (
         streamed.n_seen, streamed.pos, streamed.gapped)
     for k in range(n, n + 80):  # on through the next rebuild: the two stay equal
         a, b = engine.step_many([streamed, restored], w[[k, k], :2], w[[k, k], 2:])
         assert a.k == b.k == k
-        np.testing.assert_allclose(b.x_hat, a.x_hat, atol=1e-5, rtol=0)
+        assert_float32_close(b.x_hat, a.x_hat)
 
 
 def test_streams_in_scattered_slots_equal_each_alone(model_path, streams):
@@ -256,7 +257,7 @@ def test_streams_in_scattered_slots_equal_each_alone(model_path, streams):
     got = np.array([[r.x_hat for r in engine.step_many(ss[:4], streams[:, k, :2],
                                                         streams[:, k, 2:])]
                     for k in range(120)])  # (k, stream, 2)
-    np.testing.assert_allclose(got.transpose(1, 0, 2), np.array(alone), atol=1e-5, rtol=0)
+    assert_float32_close(got.transpose(1, 0, 2), np.array(alone))
 
 
 def test_model_step_takes_rows_in_any_order(model_path, streams):
@@ -273,4 +274,4 @@ def test_model_step_takes_rows_in_any_order(model_path, streams):
         cache = engine.cache.clone()
         sorted_mean, _ = engine.model.step(w, cache, slots, pos)
         shuffled_mean, _ = engine.model.step(w[order], engine.cache, slots[order], pos[order])
-    torch.testing.assert_close(shuffled_mean, sorted_mean[order], atol=1e-6, rtol=0)
+    assert_float32_close(shuffled_mean, sorted_mean[order])

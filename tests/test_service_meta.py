@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import experiments, wait_for, zenoh_config
+from tolerances import assert_float32_close
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +72,8 @@ def test_concurrent_sessions_equal_streams_alone_past_n_ctx(meta_server, model_p
     for i, got in enumerate(results):
         assert [g["k"] for g in got] == list(range(T))
         ref_x, ref_std = alone(model_path, data["u"][i], data["y"][i])
-        np.testing.assert_allclose([g["x_hat"] for g in got], ref_x, rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose([g["x_std"] for g in got], ref_std, rtol=1e-5, atol=1e-4)
+        assert_float32_close([g["x_hat"] for g in got], ref_x)
+        assert_float32_close([g["x_std"] for g in got], ref_std)
 
 
 def _histogram(text: str, name: str, backend: str) -> tuple[float, float]:
@@ -114,7 +115,7 @@ def test_zenoh_samples_of_many_sessions_share_model_calls(meta_server, model_pat
         msgs = got[f"zm-{i}"]
         assert [m["k"] for m in msgs] == list(range(T))
         ref_x, _ = alone(model_path, data["u"][i], data["y"][i])
-        np.testing.assert_allclose([m["x_hat"] for m in msgs], ref_x, rtol=1e-5, atol=1e-4)
+        assert_float32_close([m["x_hat"] for m in msgs], ref_x)
     s0, c0 = _histogram(m0, "evap_batch_size", "meta_filter")
     s1, c1 = _histogram(m1, "evap_batch_size", "meta_filter")
     assert s1 - s0 == n * T - 1  # every sample stepped once
@@ -145,6 +146,5 @@ def test_delete_during_a_batch_spares_the_other_sessions(meta_server, model_path
         assert ra.json()["error"] == "unknown_session"
     assert rb.status_code == 200
     ref_x, _ = alone(model_path, data["u"][1], data["y"][1])
-    np.testing.assert_allclose([e["x_hat"] for e in rb.json()["estimates"]], ref_x, rtol=1e-5,
-                               atol=1e-4)
+    assert_float32_close([e["x_hat"] for e in rb.json()["estimates"]], ref_x)
     assert "Traceback" not in meta_server.log()
