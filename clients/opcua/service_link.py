@@ -1,0 +1,332 @@
+"""One plant's session at the estimation service, over REST: its outbox and how it is sent.
+
+Ticks that are samples wait in a bounded outbox (``buffer`` ticks; when it is full the oldest is
+dropped and counted) and are sent in order, one request at a time, batched when a backlog has
+built up. What comes back goes to ``on_answers`` (the bridge writes it to the plant's nodes).
+
+Never twice: a sample leaves the outbox only when the service has answered it, or when the
+session shows it applied. When a request's outcome is unknown (the connection broke after the
+request went out, or a 5xx), the session's ``k`` is read back before anything is resent: the
+samples it counts as applied are not sent again. The session is kept: created at start (or
+adopted, when it exists), created again with the same id if the service lost it (it restarted
+without its state), so sampling goes on; an estimate whose answer was lost is counted.
+
+Imports httpx and the bridge's own sampling and map types; nothing of the service.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+from collections import deque
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+import httpx
+
+from clients.opcua.mapfile import BridgeConfig, PlantMap
+from clients.opcua.sampling import Sample
+
+log = logging.getLogger("evap.opcua.service")
+
+
+@dataclass(slots=True)
+class Pending:
+    tick: int
+    t_tick: float  # the tick's scheduled time (monotonic [s])
+    sample: Sample
+
+
+@dataclass(slots=True)
+class Answer:
+    pending: Pending
+    k: int
+    x_hat: list[float]
+    x_std: list[float] | None
+    in_support: bool | None
+
+
+@dataclass
+class SessionCounters:
+    queued: int = 0  # samples put in the outbox
+    answered: int = 0  # samples the service answered (estimates received)
+    unanswered: int = 0  # applied (the session's k says so) but the answer was lost
+    dropped: int = 0  # the outbox was full: the oldest tick was dropped
+    refused: int = 0  # the service refused the sample (422): never resent
+    recreated: int = 0  # the service had lost the session: created again
+    rewound: int = 0  # samples a restored session no longer had (restored from older state)
+    failures: int = 0  # requests that failed (service unreachable, 5xx, 503, ...)
+
+
+class _UnreachableError(Exception):
+    """The service did not take the request (it may be down); try again later."""
+
+
+class _UncertainError(Exception):
+    """The request may have been applied: read the session back before resending."""
+
+
+@dataclass
+class PlantSession:
+    plant: PlantMap
+    cfg: BridgeConfig
+    http: httpx.AsyncClient
+    on_answers: Callable[[list[Answer]], Awaitable[None]]
+    counters: SessionCounters = field(default_factory=SessionCounters)
+    outbox: deque[Pending] = field(default_factory=deque)
+    acked_k: int | None = None  # the session's k as last known; None: not opened yet
+    reachable: bool = False
+    last_error: str = ""
+
+    def __post_init__(self) -> None:
+        self._wake = asyncio.Event()
+        self._inflight: list[Pending] = []  # taken from the outbox, outcome not known yet
+        self._single = 0  # samples to send one at a time (after a batch was refused)
+        self._batch_limit = self.cfg.max_batch
+        self._delay = self.cfg.reconnect_min_s
+        self._headers = {"content-type": "application/json"}
+        if self.cfg.api_key is not None:
+            self._headers["authorization"] = f"Bearer {self.cfg.api_key.reveal()}"
+
+    @property
+    def sid(self) -> str:
+        return self.plant.session
+
+    @property
+    def buffered(self) -> int:
+        return len(self.outbox) + len(self._inflight)
+
+    def enqueue(self, p: Pending) -> None:
+        self.outbox.append(p)
+        self._trim()
+        self.counters.queued += 1
+        self._wake.set()
+
+    async def run(self) -> None:
+        """Send the outbox for ever (cancel to stop); never raises."""
+        while True:
+            try:
+                if self.acked_k is None:
+                    await self._open()
+                if not self.outbox:
+                    self._wake.clear()
+                    await self._wake.wait()
+                    continue
+                await self._send_next()
+                self._ok()
+            except asyncio.CancelledError:
+                raise
+            except _UnreachableError as exc:
+                await self._fail(str(exc))
+            except _UncertainError as exc:
+                await self._fail(str(exc))
+                await self._reconcile_until_known()
+            except Exception as exc:  # a bug must not stop the plant's sampling
+                log.exception("plant %s: unexpected error", self.sid)
+                await self._fail(f"unexpected: {exc!r}")
+
+    # --- one request ------------------------------------------------------------------------
+
+    async def _send_next(self) -> None:
+        n = 1 if self._single else min(len(self.outbox), self._batch_limit)
+        batch = [self.outbox.popleft() for _ in range(n)]
+        self._inflight = batch
+        body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
+        content = json.dumps(body[0] if n == 1 else {"samples": body}, allow_nan=False)
+        try:
+            r = await self._request("POST", f"/sessions/{self.sid}/samples", content)
+        except _UnreachableError:
+            self._requeue(batch)
+            raise
+        if r.status_code == 200:
+            got = r.json()
+            estimates = [got] if n == 1 else got["estimates"]
+            answers = [_answer(p, e) for p, e in zip(batch, estimates, strict=True)]
+            self._inflight = []
+            self.acked_k = answers[-1].k
+            self.counters.answered += n
+            self._single = max(0, self._single - n)
+            await self.on_answers(answers)
+            return
+        kind, detail = _error(r)
+        if r.status_code >= 500 and r.status_code != 503:
+            raise _UncertainError(f"{r.status_code} {kind}: {detail}")  # _inflight is reconciled
+        if r.status_code in (400, 422) and n > 1:
+            # Which sample? The session's k says how far the batch got; the rest go singly.
+            await self._reconcile(batch)
+            self._single = len(batch)
+            return
+        if r.status_code in (400, 422):
+            self._inflight = []
+            self.counters.refused += 1
+            self._single = max(0, self._single - 1)
+            log.error("plant %s: the service refused the sample of tick %d (%s: %s); it is "
+                      "not sent again", self.sid, batch[0].tick, kind, detail)
+            return
+        self._requeue(batch)  # below: the service did not apply it
+        if r.status_code == 404:
+            log.warning("plant %s: the service has no session %s (%s): creating it again",
+                        self.sid, self.sid, detail)
+            self.counters.recreated += 1
+            await self._create()
+            return
+        if r.status_code == 413:
+            self._batch_limit = max(1, n // 2)
+            return
+        if r.status_code in (401, 403):
+            raise _UnreachableError(_auth_message(r.status_code, detail, self.cfg))
+        raise _UnreachableError(f"{r.status_code} {kind}: {detail}")  # 429, 503, other 4xx
+
+    async def _request(self, method: str, path: str, content: str | None = None) -> httpx.Response:
+        try:
+            return await self.http.request(method, self.cfg.service + path, content=content,
+                                           headers=self._headers)
+        except (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout) as exc:
+            raise _UnreachableError(f"service unreachable at {self.cfg.service}: "
+                               f"{type(exc).__name__}") from None
+        except httpx.TransportError as exc:
+            if method == "GET":
+                raise _UnreachableError(f"{type(exc).__name__} reading the session") from None
+            raise _UncertainError(f"no answer from {self.cfg.service}: "
+                                  f"{type(exc).__name__}") from None
+
+    def _requeue(self, batch: list[Pending]) -> None:
+        """Put samples that were not applied back at the head of the outbox, in order."""
+        self._inflight = []
+        self.outbox.extendleft(reversed(batch))
+        self._trim()
+
+    def _trim(self) -> None:
+        while len(self.outbox) + len(self._inflight) > self.cfg.buffer and self.outbox:
+            self.outbox.popleft()
+            self.counters.dropped += 1
+
+    # --- the session ------------------------------------------------------------------------
+
+    async def _open(self) -> None:
+        """Create the session, or adopt it when it exists (a restarted bridge keeps it)."""
+        await self._create(adopt=True)
+
+    async def _create(self, adopt: bool = False) -> None:
+        body = {"session_id": self.sid}
+        if self.plant.backend:
+            body["backend"] = self.plant.backend
+        if self.plant.params:
+            body["params"] = self.plant.params
+        r = await self._request("POST", "/sessions", json.dumps(body))
+        if r.status_code == 201:
+            self.acked_k = -1
+            log.info("plant %s: session created (%s)", self.sid, r.json().get("backend"))
+            return
+        kind, detail = _error(r)
+        if r.status_code == 409:
+            info = await self._info()
+            if info is None:
+                raise _UnreachableError("the session exists and vanished at once; retrying")
+            if adopt and self.plant.backend and info.get("backend") != self.plant.backend:
+                log.warning("plant %s: the session exists with backend %s, not %s as mapped: "
+                            "kept (delete it at the service to start over)", self.sid,
+                            info.get("backend"), self.plant.backend)
+            self.acked_k = int(info["k"])
+            log.info("plant %s: session exists, continuing after k = %d", self.sid, self.acked_k)
+            return
+        if r.status_code in (401, 403):
+            raise _UnreachableError(_auth_message(r.status_code, detail, self.cfg))
+        raise _UnreachableError(f"cannot create session {self.sid}: {r.status_code} {kind}: "
+                                f"{detail}")
+
+    async def _info(self) -> dict | None:
+        r = await self._request("GET", f"/sessions/{self.sid}")
+        if r.status_code == 404:
+            return None
+        if r.status_code != 200:
+            kind, detail = _error(r)
+            if r.status_code in (401, 403):
+                raise _UnreachableError(_auth_message(r.status_code, detail, self.cfg))
+            raise _UnreachableError(f"reading session {self.sid}: {r.status_code} {kind}: {detail}")
+        return r.json()
+
+    async def _reconcile_until_known(self) -> None:
+        """After an unknown outcome: read the session back (retrying while the service is
+        unreachable) and drop from the outbox what it applied."""
+        batch = self._inflight
+        while True:
+            try:
+                await self._reconcile(batch)
+                return
+            except _UnreachableError as exc:
+                await self._fail(str(exc))
+
+    async def _reconcile(self, batch: list[Pending]) -> None:
+        base = self.acked_k
+        info = await self._info()
+        if info is None:  # the service lost the session (restarted without its state)
+            log.warning("plant %s: the service has no session %s any more: creating it again",
+                        self.sid, self.sid)
+            self.counters.recreated += 1
+            self._requeue(batch)
+            await self._create()
+            return
+        k = int(info["k"])
+        applied = k - (base if base is not None else -1)
+        if applied < 0:
+            log.warning("plant %s: the session is back at k = %d, behind the %d the bridge had "
+                        "acknowledged (restored from older state): %d estimates lost there",
+                        self.sid, k, base, -applied)
+            self.counters.rewound += -applied
+            applied = 0
+        applied = min(applied, len(batch))
+        self._requeue(batch[applied:])
+        self.acked_k = k
+        if applied:
+            self.counters.unanswered += applied
+            est = info.get("estimate")
+            if est and int(est.get("k", -2)) == k:  # the last one can still be written
+                self.counters.unanswered -= 1
+                self.counters.answered += 1
+                await self.on_answers([_answer(batch[applied - 1], est)])
+            log.warning("plant %s: %d sample(s) were applied without an answer reaching the "
+                        "bridge; not sent again", self.sid, applied)
+
+    # --- backoff ----------------------------------------------------------------------------
+
+    def _ok(self) -> None:
+        if not self.reachable and self.last_error:
+            log.info("plant %s: service reachable again", self.sid)
+        self.reachable, self.last_error = True, ""
+        self._delay = self.cfg.reconnect_min_s
+
+    async def _fail(self, why: str) -> None:
+        self.counters.failures += 1
+        if why != self.last_error:
+            log.warning("plant %s: %s (retrying, %d tick(s) buffered)", self.sid, why,
+                        len(self.outbox))
+        self.reachable, self.last_error = False, why
+        await asyncio.sleep(self._delay)
+        self._delay = min(2 * self._delay, self.cfg.reconnect_max_s)
+
+
+def _answer(p: Pending, e: dict) -> Answer:
+    std = e.get("x_std")
+    return Answer(p, int(e["k"]), [float(v) for v in e["x_hat"]],
+                  [float(v) for v in std] if std and all(math.isfinite(v) for v in std) else None,
+                  e.get("in_support"))
+
+
+def _error(r: httpx.Response) -> tuple[str, str]:
+    try:
+        body = r.json()
+        return str(body.get("error", "error")), str(body.get("detail", ""))[:300]
+    except (ValueError, AttributeError):
+        return "error", (r.text or r.reason_phrase)[:300]
+
+
+def _auth_message(status: int, detail: str, cfg: BridgeConfig) -> str:
+    if status == 401:
+        hint = ("set api_key_env (or api_key_file) in [bridge]" if cfg.api_key is None else
+                "the access key in the map was refused (unknown or revoked)")
+    else:
+        hint = "the access key's role is too low: a writer key is needed"
+    return f"{status} from the service ({detail}): {hint}"
