@@ -1,6 +1,8 @@
 """``service.app:app``: the FastAPI app; its lifespan owns every resource.
 
-Startup, in order: settings (``EVAP_*`` environment variables), metrics, backends (EKFs,
+Startup, in order: settings (``EVAP_*`` environment variables), access (the keys file: a
+malformed one stops the start, naming its file and line; SIGHUP re-reads it), metrics,
+backends (EKFs,
 and the meta-filter model if the file loads), the session store and its micro-batchers,
 the Zenoh bridge and the event hub (the store's estimate listeners: each estimate fans out
 once, to Zenoh and to the ``/sessions/{id}/events`` readers), the idle-eviction task. Shutdown
@@ -11,17 +13,24 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import logging
+import signal
+import threading
 from collections.abc import AsyncIterator
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
 
+from service.access import Access, KeysFileError
 from service.backends import Backends
-from service.errors import install_handlers
 from service.events import EventHub
 from service.fastpath import SamplesFastPath
+from service.http_errors import install_handlers
 from service.metrics import Metrics
 from service.routers import dashboard, events, health, sessions
+from service.routers.deps import ReaderDep
 from service.sessions import SessionStore
 from service.settings import Settings, otel_from_env
 from service.zenoh_bridge import ZenohBridge
@@ -42,6 +51,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         s = settings or Settings()
         loop = asyncio.get_running_loop()
+        try:
+            access = Access.from_settings(s)
+        except KeysFileError as exc:
+            log.error("cannot start: %s", exc)
+            raise SystemExit(f"cannot start: {exc}") from None
+        app.state.access = access
+        hup = _reload_on_sighup(loop, access)
         metrics = Metrics()
         backends = Backends(s, metrics)
         await backends.start(loop)
@@ -62,6 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            if hup:
+                loop.remove_signal_handler(signal.SIGHUP)
             evictor.cancel()
             hub.end_all()
             if bridge is not None:
@@ -74,7 +92,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # profile under HTTP load (idle machine; a wrk A/B after it was within the noise).
     otel = settings.otel if settings is not None else otel_from_env()
     telemetry = None if otel else {"tracing": False, "metrics": False, "logs": False}
+    # The documentation routes are the app's own (below), so that they need a key too.
     app = FastAPI(title="evap-metafilter", lifespan=lifespan, telemetry=telemetry,
+                  docs_url=None, redoc_url=None, openapi_url=None,
                   description="In-context state estimation for the evaporation-process class: "
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
     install_handlers(app)
@@ -83,7 +103,52 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(events.router)
     dashboard.install(app)
+    _install_docs(app)
     return app
+
+
+def _reload_on_sighup(loop: asyncio.AbstractEventLoop, access: Access) -> bool:
+    """SIGHUP re-reads the keys file (a revoked key stops working without a restart). Only
+    from the main thread, where signal handlers live (an app in a test thread: no)."""
+    if access.path is None or threading.current_thread() is not threading.main_thread():
+        return False
+    loop.add_signal_handler(signal.SIGHUP, access.reload)
+    return True
+
+
+def _keys_optional(document: dict) -> dict:
+    """The document of a service without keys: every operation's security gains the empty
+    requirement (OpenAPI: "no credentials also do"), which is the truth for its loopback
+    clients; a generated client still takes a key."""
+    doc = copy.deepcopy(document)
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            if isinstance(op, dict) and op.get("security"):
+                op["security"] = [{}, *op["security"]]
+    return doc
+
+
+def _install_docs(app: FastAPI) -> None:
+    """``/openapi.json``, ``/docs`` and ``/redoc``: FastAPI's, behind a reader's access (a key,
+    or the dashboard's cookie in a browser)."""
+
+    keyless: list[dict] = []  # the document as a service without keys answers it, once made
+
+    @app.get("/openapi.json", include_in_schema=False)
+    async def openapi(request: Request, _who: ReaderDep) -> JSONResponse:
+        if request.app.state.access.keys is not None:
+            return JSONResponse(app.openapi())
+        if not keyless:
+            keyless.append(_keys_optional(app.openapi()))
+        return JSONResponse(keyless[0])
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs(_who: ReaderDep) -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{app.title} - docs")
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(_who: ReaderDep) -> HTMLResponse:
+        return get_redoc_html(openapi_url="/openapi.json", title=f"{app.title} - ReDoc")
 
 
 app = create_app()

@@ -1,22 +1,20 @@
-"""One exception hierarchy for the service, mapped to HTTP status and JSON in one place.
+"""The service's one exception hierarchy: plain data, no web framework.
 
-Every error response is ``{"error": kind, "detail": message}`` (:class:`ErrorOut`). The same
-``kind`` strings label the ``evap_errors_total`` metric and the Zenoh ``evap/<id>/error``
-messages, and ``clients.client`` maps them back to typed exceptions. Routes declare the errors
-they raise with :func:`error_responses`, so the OpenAPI document says, per status, which kinds
-come back and in what shape; FastAPI's default 422 (``HTTPValidationError``, a body this
-service never sends) is replaced by that shape everywhere.
+An :class:`EvapError` carries a ``kind`` (``"unknown_session"``, ...), the HTTP ``status`` it
+answers with, a ``detail`` for a person, and optional response ``headers``
+(``WWW-Authenticate`` of a 401). The same ``kind`` strings label the ``evap_errors_total``
+metric and the Zenoh ``evap/<id>/error`` messages, and ``clients.client`` maps them back to
+typed exceptions. Every error body is ``{"error": kind, "detail": message}``
+(:class:`ErrorOut`, :func:`error_body`).
+
+The core (sessions, batching, backends, the Zenoh bridge) imports this module only; the HTTP
+side (handlers, the OpenAPI rewrite, ``responses=`` of the routes) is
+:mod:`service.http_errors`. This module imports pydantic and nothing of the service.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
-
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
-from starlette.exceptions import HTTPException
 
 
 class EvapError(Exception):
@@ -24,10 +22,13 @@ class EvapError(Exception):
 
     status = 400
     kind = "bad_request"
+    headers: dict[str, str] | None = None  # response headers the error needs, if any
 
-    def __init__(self, detail: str):
+    def __init__(self, detail: str, headers: dict[str, str] | None = None):
         super().__init__(detail)
         self.detail = detail
+        if headers is not None:
+            self.headers = headers
 
 
 class InvalidInputError(EvapError):
@@ -92,6 +93,21 @@ class InternalError(EvapError):
     status, kind = 500, "internal"
 
 
+class UnauthorizedError(EvapError):
+    """No key, an unknown, revoked or malformed key (or, without keys, a client beyond
+    loopback). RFC 6750: the answer names the scheme, ``Bearer``."""
+
+    status, kind = 401, "unauthorized"
+    headers = {"WWW-Authenticate": 'Bearer realm="evap"'}
+
+
+class ForbiddenError(EvapError):
+    """A valid key whose role is too low for the request."""
+
+    status, kind = 403, "forbidden"
+    headers = {"WWW-Authenticate": 'Bearer realm="evap", error="insufficient_scope"'}
+
+
 class ErrorOut(BaseModel):
     """The body of every error response."""
 
@@ -101,17 +117,6 @@ class ErrorOut(BaseModel):
 
 # Request validation (body, path, query) fails as one of these, whatever the route.
 VALIDATION_ERRORS: tuple[type[EvapError], ...] = (InvalidInputError, MalformedJSONError)
-
-
-def error_responses(*errors: type[EvapError]) -> dict[int | str, dict]:
-    """``responses=`` of a route that raises ``errors``: per status, :class:`ErrorOut` and the
-    kinds that status carries."""
-    kinds: dict[int, list[str]] = defaultdict(list)
-    for e in errors:
-        if e.kind not in kinds[e.status]:
-            kinds[e.status].append(e.kind)
-    return {status: {"model": ErrorOut, "description": "error: " + ", ".join(k)}
-            for status, k in sorted(kinds.items())}
 
 
 BODY_TAGS = ("sample", "batch")  # tags of the one-sample | batch union (routers.sessions)
@@ -144,74 +149,3 @@ def from_validation(errors: list[dict]) -> EvapError:
     return InvalidInputError(validation_message(errors))
 
 
-# Kinds of the errors Starlette and FastAPI raise themselves (a body that is not UTF-8, an
-# unknown path, a wrong method).
-_HTTP_KINDS = {400: MalformedJSONError.kind, 404: "not_found", 405: "method_not_allowed"}
-
-
-def install_handlers(app: FastAPI) -> None:
-    """Map :class:`EvapError`, request validation errors and Starlette's own HTTP errors to
-    ``{"error", "detail"}``."""
-
-    @app.exception_handler(EvapError)
-    async def _evap(request: Request, exc: EvapError) -> JSONResponse:
-        _count(request, exc.kind)
-        return JSONResponse(error_body(exc.kind, exc.detail), status_code=exc.status)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        err = from_validation(list(exc.errors()))
-        _count(request, err.kind)
-        return JSONResponse(error_body(err.kind, err.detail), status_code=err.status)
-
-    @app.exception_handler(HTTPException)
-    async def _http(request: Request, exc: HTTPException) -> JSONResponse:
-        kind = _HTTP_KINDS.get(exc.status_code, "http_error")
-        _count(request, kind)
-        return JSONResponse(error_body(kind, str(exc.detail)), status_code=exc.status_code,
-                            headers=exc.headers)
-
-    _document_validation_errors(app)
-
-
-def _document_validation_errors(app: FastAPI) -> None:
-    """Make the OpenAPI document tell the truth about errors. Where FastAPI documents its
-    default 422 ``HTTPValidationError``, the handler above answers :class:`ErrorOut` (422
-    ``invalid_input``; 400 ``malformed_json`` too for a body that is not JSON), and every
-    error response comes from these handlers, so one documented without a body is an
-    :class:`ErrorOut` too."""
-    generate = app.openapi
-    default_ref = "#/components/schemas/HTTPValidationError"
-    content = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}
-    validation = {str(status): {"description": r["description"], "content": content}
-                  for status, r in error_responses(*VALIDATION_ERRORS).items()}
-
-    def openapi() -> dict:
-        if app.openapi_schema is not None:
-            return app.openapi_schema
-        schema = generate()  # FastAPI caches it in app.openapi_schema: edited once, here
-        for path in schema.get("paths", {}).values():
-            for op in path.values():
-                responses = op.get("responses", {})
-                default = responses.get("422", {}).get("content", {}).get("application/json", {})
-                if default.get("schema", {}).get("$ref") == default_ref:
-                    del responses["422"]
-                    for status, r in validation.items():
-                        if status == "422" or "requestBody" in op:  # 400: a body to parse
-                            responses.setdefault(status, r)
-                for status, r in responses.items():
-                    if status[:1] in "45" and "content" not in r:
-                        r["content"] = content
-        schemas = schema.setdefault("components", {}).setdefault("schemas", {})
-        schemas.pop("HTTPValidationError", None)
-        schemas.pop("ValidationError", None)
-        schemas["ErrorOut"] = ErrorOut.model_json_schema()
-        return schema
-
-    app.openapi = openapi
-
-
-def _count(request: Request, kind: str) -> None:
-    metrics = getattr(request.app.state, "metrics", None)
-    if metrics is not None:
-        metrics.errors.labels(kind=kind, transport="http").inc()

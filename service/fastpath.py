@@ -6,9 +6,11 @@ what FastAPI and Starlette do around it (exception middleware, exit stacks, two 
 matching, a ``Request`` and a ``Response`` object). This middleware sits inside the app's
 outer middleware (server errors, body limits) and answers that one endpoint itself with
 :func:`service.routers.sessions.apply_samples`, the function the FastAPI route calls too, so
-the answers, the errors (``{"error", "detail"}`` with their status, counted in
-``evap_errors_total``) and the OpenAPI document (the FastAPI route's) are the same. Every
-other request goes on to the app.
+the answers, the errors (``{"error", "detail"}`` with their status and headers, counted in
+``evap_errors_total``) and the OpenAPI document (the FastAPI route's) are the same. Access
+is checked first, by :func:`service.access.authorize`, the function the route's dependency
+runs: a writer's key, and the session in its tenant's scope. Every other request goes on to
+the app.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import json
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.access import Role, authorize
 from service.errors import EvapError, error_body
 from service.routers.sessions import apply_samples
 
@@ -51,11 +54,13 @@ async def _body(receive: Receive) -> bytes | None:
             return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
-async def _answer(send: Send, status: int, payload: dict) -> None:
+async def _answer(send: Send, status: int, payload: dict,
+                  headers: dict[str, str] | None = None) -> None:
     body = json.dumps(payload, ensure_ascii=False, allow_nan=False,
                       separators=(",", ":")).encode()
+    extra = [(k.lower().encode(), v.encode()) for k, v in headers.items()] if headers else []
     await send({"type": "http.response.start", "status": status,
-                "headers": [*_HEADERS, (b"content-length", str(len(body)).encode())]})
+                "headers": [*_HEADERS, (b"content-length", str(len(body)).encode()), *extra]})
     await send({"type": "http.response.body", "body": body})
 
 
@@ -71,13 +76,14 @@ class SamplesFastPath:
         if store is None:  # not this endpoint, or the app has not started: the app answers
             await self.app(scope, receive, send)
             return
-        raw = await _body(receive)
-        if raw is None:
-            return
         try:
-            payload = await apply_samples(store, sid, raw)
+            who = authorize(scope, scope["app"].state.access, Role.writer)
+            raw = await _body(receive)
+            if raw is None:
+                return
+            payload = await apply_samples(store, sid, raw, who.scope)
         except EvapError as exc:
             store.metrics.errors.labels(kind=exc.kind, transport="http").inc()
-            await _answer(send, exc.status, error_body(exc.kind, exc.detail))
+            await _answer(send, exc.status, error_body(exc.kind, exc.detail), exc.headers)
             return
         await _answer(send, 200, payload)

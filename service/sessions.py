@@ -12,6 +12,11 @@ transport brought them. Memory per session is bounded (``max_pending`` queued sa
 ring buffer, the filter's own bounded state); the number of sessions is bounded
 (``max_sessions``) and idle sessions are evicted after ``idle_timeout_s``.
 
+Tenancy (SPEC 7) is enforced here, once, in the lookups: a lookup with a ``scope`` (a tenant)
+finds only that tenant's sessions, ids ``<tenant>.<name>`` (:mod:`service.access.tenancy`),
+and answers any other id exactly as an unknown one; ``create`` with a tenant names the
+session in its namespace.
+
 Every committed estimate goes, once, to the store's ``estimate_listeners`` (the Zenoh bridge,
 the event hub of ``/sessions/{id}/events``); every removed session to its ``close_listeners``.
 """
@@ -29,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from service.access.tenancy import MAX_SESSION_ID, in_scope, namespaced
 from service.backends import Backend, Backends
 from service.batching import Job, MicroBatcher, Outcome
 from service.errors import (
@@ -36,6 +42,7 @@ from service.errors import (
     BatchTooLargeError,
     EvapError,
     InternalError,
+    InvalidInputError,
     SessionExistsError,
     ShuttingDownError,
     TooManySessionsError,
@@ -211,8 +218,11 @@ class SessionStore:
     def __len__(self) -> int:
         return len(self._sessions)
 
-    def ids(self) -> list[str]:
-        return list(self._sessions)
+    def ids(self, scope: str | None = None) -> list[str]:
+        return [sid for sid in self._sessions if in_scope(sid, scope)]
+
+    def count(self, scope: str | None = None) -> int:
+        return len(self._sessions) if scope is None else len(self.ids(scope))
 
     def start(self) -> None:
         for b in self.batchers.values():
@@ -228,25 +238,31 @@ class SessionStore:
             except Exception:  # one listener's failure must not stop the others or the round
                 log.exception("estimate listener %r failed", listener)
 
-    def page(self, offset: int, limit: int, query: str = "") -> tuple[int, list[Session]]:
-        """Sessions in creation order whose id or backend contains ``query`` (any case):
-        their number and the ``limit`` of them from ``offset``."""
+    def page(self, offset: int, limit: int, query: str = "",
+             scope: str | None = None) -> tuple[int, list[Session]]:
+        """Sessions of ``scope`` in creation order whose id or backend contains ``query``
+        (any case): their number and the ``limit`` of them from ``offset``."""
         q = query.lower()
-        matched = [s for s in self._sessions.values()
-                   if q in s.id.lower() or q in s.backend.name] if q \
-            else list(self._sessions.values())
+        mine = self._sessions.values() if scope is None else \
+            [s for s in self._sessions.values() if in_scope(s.id, scope)]
+        matched = [s for s in mine if q in s.id.lower() or q in s.backend.name] if q \
+            else list(mine)
         return len(matched), matched[offset:offset + limit]
 
     # --- creation and lookup ------------------------------------------------------------
     def create(self, backend: str | None = None, params: dict | None = None,
-               session_id: str | None = None) -> Session:
+               session_id: str | None = None, tenant: str | None = None) -> Session:
         """Register a session now (so samples can queue on it) and open its filter in the
-        background; ``await store.opened(session)`` to know it is open."""
+        background; ``await store.opened(session)`` to know it is open. With ``tenant``, the
+        id is ``<tenant>.<session_id or uuid4 hex>``."""
         if self._closing:
             raise ShuttingDownError("the service is shutting down")
         b = self.backends.get(backend)
         p = b.check_params(params)
-        sid = session_id or uuid.uuid4().hex
+        sid = namespaced(tenant, session_id or uuid.uuid4().hex)
+        if len(sid) > MAX_SESSION_ID:
+            raise InvalidInputError(f"session_id: {sid!r} (with the tenant's prefix) is longer "
+                                    f"than {MAX_SESSION_ID} characters")
         if sid in self._sessions:
             raise SessionExistsError(f"session {sid!r} already exists")
         if len(self._sessions) >= self.settings.max_sessions:
@@ -281,14 +297,15 @@ class SessionStore:
         s.filter = f
         self.batchers[s.backend.name].notify(s)
 
-    def get(self, sid: str) -> Session:
-        try:
-            return self._sessions[sid]
-        except KeyError:
-            raise UnknownSessionError(f"no session {sid!r}") from None
+    def get(self, sid: str, scope: str | None = None) -> Session:
+        """The session ``sid``; unknown, or outside ``scope``: the same 404, the same body."""
+        s = self._sessions.get(sid)
+        if s is None or not in_scope(sid, scope):
+            raise UnknownSessionError(f"no session {sid!r}")
+        return s
 
-    def find(self, sid: str) -> Session | None:
-        return self._sessions.get(sid)
+    def find(self, sid: str, scope: str | None = None) -> Session | None:
+        return self._sessions.get(sid) if in_scope(sid, scope) else None
 
     def get_or_create(self, sid: str) -> Session:
         """The session ``sid``, created with the default backend if unknown (Zenoh path)."""
@@ -322,8 +339,8 @@ class SessionStore:
         return job
 
     # --- deletion and eviction ----------------------------------------------------------
-    def delete(self, sid: str) -> None:
-        self._remove(self.get(sid), "deleted")
+    def delete(self, sid: str, scope: str | None = None) -> None:
+        self._remove(self.get(sid, scope), "deleted")
 
     def _remove(self, s: Session, why: str, err: EvapError | None = None) -> None:
         if s.closed:

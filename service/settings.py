@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, TypeAdapter, field_validator
+from pydantic import Field, TypeAdapter, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 # The shipped model, found next to the package (not relative to the working directory).
@@ -42,11 +42,32 @@ class Settings(BaseSettings):
         "meta_filter", description="backend of sessions created without one (Zenoh auto-create)"
     )
     zenoh: bool = Field(True, description="run the Zenoh bridge (on/off)")
-    zenoh_mode: Literal["peer", "client"] = "peer"
+    zenoh_mode: Literal["peer", "client", "router"] = Field(
+        "peer", description="peer (default), client (of EVAP_ZENOH_CONNECT's router) or router: "
+        "the service is the Zenoh router the plants connect to in client mode (needed for "
+        "EVAP_ZENOH_USERS)")
     zenoh_listen: str = Field("tcp/127.0.0.1:7447", description="comma-separated endpoints")
     zenoh_connect: str = Field("", description="comma-separated endpoints (default: none)")
     zenoh_multicast: bool = Field(False, description="multicast scouting (off unless set on)")
-    zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file for everything else")
+    zenoh_config: Path | None = Field(
+        None, description="Zenoh JSON5 file for everything else (TLS certificates: "
+        "transport/link/tls/listen_certificate, listen_private_key; endpoints such as "
+        "tls/0.0.0.0:7447 go in EVAP_ZENOH_LISTEN)")
+    zenoh_users: Path | None = Field(
+        None, description="Zenoh user/password file (usrpwd dictionary: 'user:password' lines; "
+        "user 'T' reaches the sessions 'T.*', user 'T.P' the session 'T.P' only). Set: a "
+        "participant without valid credentials cannot connect, and the service installs "
+        "Zenoh access control (plants put their sessions' samples and receive their x_hat "
+        "and error; only the service publishes x_hat and error). Needs EVAP_ZENOH_MODE=router")
+    api_keys: Path | None = Field(
+        None, description="access keys file ('tenant role sha256hex' lines, written by "
+        "python -m service.keys); re-read on SIGHUP. Set: every request but /healthz and "
+        "/readyz needs 'Authorization: Bearer <key>' (or the dashboard's cookie, for reading)")
+    allow_anonymous: bool = Field(
+        False, description="without EVAP_API_KEYS, serve clients beyond loopback too, without "
+        "a key (default: only loopback clients are served without keys)")
+    metrics_public: bool = Field(
+        False, description="/metrics without a key (a Prometheus scraper without one)")
     max_sessions: int = Field(1024, ge=1, description="open sessions at most")
     idle_timeout_s: float = Field(3600.0, gt=0, description="evict sessions idle this long [s]")
     max_batch_samples: int = Field(1000, ge=1, description="samples in one POST at most")
@@ -75,6 +96,13 @@ class Settings(BaseSettings):
     @classmethod
     def _lower(cls, v: object) -> object:
         return v.lower() if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _users_need_router(self) -> Settings:
+        if self.zenoh_users is not None and self.zenoh and self.zenoh_mode != "router":
+            raise ValueError("EVAP_ZENOH_USERS needs EVAP_ZENOH_MODE=router: plants connect to "
+                             "the service in client mode and its access control applies there")
+        return self
 
     @property
     def listen_endpoints(self) -> list[str]:

@@ -6,6 +6,12 @@ lists the sessions a page at a time (``/dashboard/api/sessions``, filtered and p
 thousand sessions cost one page of rows), and shows one session at
 ``/dashboard/sessions/{id}``: the ring buffer of its last samples and estimates
 (``/dashboard/api/view``), then every new estimate from ``/sessions/{id}/events``.
+
+With keys (SPEC 7) the page asks for a key once and exchanges it (``POST /dashboard/login``,
+the key in ``Authorization: Bearer``) for an HttpOnly, SameSite=Strict cookie that only
+reads: the JSON API and the event stream accept it on GET, nothing accepts it on POST or
+DELETE. The page and its static files are open (they hold no data); everything they show
+comes from routes that need a key or the cookie, and shows the caller's sessions only.
 """
 
 from __future__ import annotations
@@ -14,12 +20,15 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, FastAPI, Query
+from fastapi import APIRouter, FastAPI, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
 
-from service.errors import InvalidInputError, error_responses
-from service.routers.deps import StoreDep
+from service.access.cookie import COOKIE_NAME
+from service.errors import InvalidInputError
+from service.http_errors import error_responses
+from service.routers.deps import READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
 from service.schemas import SessionId, SessionPage, SessionView
 from service.sessions import Session
 
@@ -45,30 +54,65 @@ async def dashboard_session(session_id: str) -> FileResponse:
     return FileResponse(STATIC / "dashboard.html")
 
 
+class LoginOut(BaseModel):
+    tenant: str | None
+    role: str
+    sees_all: bool
+    cookie: bool  # False without keys (nothing to log in to: loopback is served as it is)
+
+
+@router.post("/dashboard/login", response_model=LoginOut, operation_id="dashboard_login",
+             responses=error_responses(*READ_ERRORS))
+async def login(request: Request, who: KeyReaderDep) -> JSONResponse:
+    """Exchange the key of ``Authorization: Bearer`` for the dashboard's cookie: HttpOnly,
+    SameSite=Strict, reading only, for 12 h or until the key is revoked."""
+    access = request.app.state.access
+    out = JSONResponse({"tenant": who.tenant, "role": who.role.name, "sees_all": who.sees_all,
+                        "cookie": access.keys is not None})
+    if access.keys is not None:
+        entry = access.keys.match(_bearer_key(request))
+        out.set_cookie(COOKIE_NAME, access.cookie_for(entry), max_age=access.cookies.max_age_s,
+                       path="/", httponly=True, samesite="strict",
+                       secure=request.url.scheme == "https")
+    return out
+
+
+def _bearer_key(request: Request) -> str:
+    return request.headers["authorization"].split(None, 1)[1].strip()
+
+
+@router.post("/dashboard/logout", status_code=204, include_in_schema=False)
+async def logout() -> Response:
+    """Forget the cookie (open: it only clears it)."""
+    out = Response(status_code=204)
+    out.delete_cookie(COOKIE_NAME, path="/", httponly=True, samesite="strict")
+    return out
+
+
 # The routes answer JSONResponse (no second validation of what the store built); the models
 # are the documentation, as in routers.sessions.
-@router.get("/dashboard/api/sessions", response_model=SessionPage,
-            responses=error_responses(InvalidInputError))
-async def session_page(store: StoreDep,
+@router.get("/dashboard/api/sessions", response_model=SessionPage, operation_id="session_page",
+            responses=error_responses(*READ_ERRORS, InvalidInputError))
+async def session_page(store: StoreDep, who: ReaderDep,
                        offset: Annotated[int, Query(ge=0)] = 0,
                        limit: Annotated[int, Query(ge=1, le=PAGE_MAX)] = 50,
                        q: Annotated[str, Query(max_length=64)] = "") -> JSONResponse:
     """One page of the sessions (creation order) whose id or backend contains ``q``: id,
     backend, k, samples per second over the last 10 s, the last estimate, and for
     ``meta_filter`` the samples outside the model's input support."""
-    matched, page = store.page(offset, limit, q)
+    matched, page = store.page(offset, limit, q, who.scope)
     now = time.monotonic()
-    return JSONResponse({"total": len(store), "matched": matched, "offset": offset,
+    return JSONResponse({"total": store.count(who.scope), "matched": matched, "offset": offset,
                          "limit": limit, "sessions": [s.summary(now) for s in page]})
 
 
-@router.get("/dashboard/api/view", response_model=SessionView,
-            responses=error_responses(InvalidInputError))
-async def session_view(store: StoreDep, session_id: Annotated[SessionId, Query()],
+@router.get("/dashboard/api/view", response_model=SessionView, operation_id="session_view",
+            responses=error_responses(*READ_ERRORS, InvalidInputError))
+async def session_view(store: StoreDep, who: ReaderDep, session_id: Annotated[SessionId, Query()],
                        history: bool = True) -> JSONResponse:
     """What the session page draws: the session's info and the samples and estimates of its
     ring buffer. An unknown session is ``found: false`` (200: the page says so itself)."""
-    s = store.find(session_id)
+    s = store.find(session_id, who.scope)
     if s is None:
         return JSONResponse({"found": False, "session": None, "history": None,
                              "detail": f"no session {session_id!r} (it may have been deleted "

@@ -6,19 +6,21 @@ from fastapi import APIRouter, Request
 from starlette.background import BackgroundTask
 from starlette.responses import StreamingResponse
 
-from service.errors import InvalidInputError, UnknownSessionError, error_responses
+from service.errors import InvalidInputError, UnknownSessionError
 from service.events import EventHub, TooManyReadersError
-from service.routers.deps import StoreDep
+from service.http_errors import error_responses
+from service.routers.deps import READ_ERRORS, ReaderDep, StoreDep
 
 router = APIRouter(tags=["events"])
 
 
 @router.get("/sessions/{session_id}/events", response_class=StreamingResponse,
+            operation_id="session_events",
             responses={200: {"content": {"text/event-stream": {}},
                              "description": "one event per estimate, the JSON of Zenoh"},
-                       **error_responses(UnknownSessionError, InvalidInputError,
+                       **error_responses(*READ_ERRORS, UnknownSessionError, InvalidInputError,
                                          TooManyReadersError)})
-async def session_events(session_id: str, request: Request, store: StoreDep,
+async def session_events(session_id: str, request: Request, store: StoreDep, who: ReaderDep,
                          with_sample: bool = False) -> StreamingResponse:
     """Every estimate of the session from now on, in order, whichever transport brought its
     sample: ``data:`` is the JSON published on ``evap/<id>/x_hat`` (with ``?with_sample=1``
@@ -26,7 +28,7 @@ async def session_events(session_id: str, request: Request, store: StoreDep,
     events (``event: dropped``, with its running total); the stream ends with
     ``event: closed`` when the session is deleted or evicted."""
     hub: EventHub = request.app.state.events
-    reader = hub.open(store.get(session_id), with_sample)
+    reader = hub.open(store.get(session_id, who.scope), with_sample)
     # The background task also forgets a reader whose body never started (client gone).
     return StreamingResponse(hub.stream(reader), media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},

@@ -1,12 +1,26 @@
-"""``/healthz`` (the process answers), ``/readyz`` (model and Zenoh), ``/metrics``."""
+"""``/healthz`` (the process answers), ``/readyz`` (model and Zenoh), ``/metrics``.
+
+``/healthz`` and ``/readyz`` are open (probes have no key); with keys configured, ``/readyz``
+leaves out the number of sessions (an open count would tell anyone that sessions come and
+go). ``/metrics`` needs a reader unless ``EVAP_METRICS_PUBLIC=1``; its labels name backends,
+transports and error kinds, never a session.
+"""
 
 from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse, PlainTextResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
-from service.routers.deps import BackendsDep, MetricsDep, SettingsDep, StoreDep
+from service.http_errors import error_responses
+from service.routers.deps import (
+    READ_ERRORS,
+    BackendsDep,
+    MetricsDep,
+    MetricsReaderDep,
+    SettingsDep,
+    StoreDep,
+)
 
 router = APIRouter(tags=["health"])
 
@@ -29,18 +43,18 @@ class Readiness(BaseModel):
     model: ModelStatus
     zenoh: ZenohStatus
     backends: list[str]
-    sessions: int
+    sessions: int | None = Field(description="open sessions (null when keys are configured)")
 
 
 _READINESS = {"model": Readiness}
 
 
-@router.get("/healthz")
+@router.get("/healthz", operation_id="healthz")
 async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", response_model=Readiness,
+@router.get("/readyz", response_model=Readiness, operation_id="readyz",
             responses={503: {**_READINESS, "description": "not ready: the body says why"}})
 async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
                  store: StoreDep) -> JSONResponse:
@@ -52,11 +66,13 @@ async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
              "error": backends.model_error, "kv_cache": settings.kv_cache}
     ready = backends.model_loaded and (not settings.zenoh or zenoh["up"])
     body = {"ready": ready, "model": model, "zenoh": zenoh,
-            "backends": [b.name for b in backends.all()], "sessions": len(store)}
+            "backends": [b.name for b in backends.all()],
+            "sessions": len(store) if request.app.state.access.keys is None else None}
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@router.get("/metrics", response_class=PlainTextResponse)
-async def metrics(m: MetricsDep) -> Response:
+@router.get("/metrics", response_class=PlainTextResponse, operation_id="metrics",
+            responses=error_responses(*READ_ERRORS))
+async def metrics(m: MetricsDep, _who: MetricsReaderDep) -> Response:
     """Prometheus text format."""
     return Response(m.render(), media_type=m.content_type)

@@ -1,4 +1,9 @@
-"""``/sessions``: create, list, read, delete a session; post one sample or a batch."""
+"""``/sessions``: create, list, read, delete a session; post one sample or a batch.
+
+Every route takes its access dependency (``ReaderDep``/``WriterDep``) and looks sessions up
+in the caller's scope: another tenant's session answers as an unknown one. Bodies are read
+raw and parsed after the access check, so a refused request is a 401/403 whatever its body.
+"""
 
 from __future__ import annotations
 
@@ -23,10 +28,10 @@ from service.errors import (
     ShuttingDownError,
     TooManySessionsError,
     UnknownSessionError,
-    error_responses,
     from_validation,
 )
-from service.routers.deps import StoreDep
+from service.http_errors import error_responses
+from service.routers.deps import READ_ERRORS, WRITE_ERRORS, ReaderDep, StoreDep, WriterDep
 from service.schemas import (
     EstimateOut,
     EstimatesOut,
@@ -41,13 +46,14 @@ from service.sessions import SessionStore, estimate_dict
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
-_CREATE_ERRORS = error_responses(MalformedJSONError, InvalidInputError, InvalidParamsError,
-                                 SessionExistsError, TooManySessionsError, ModelNotLoadedError,
-                                 ShuttingDownError, InternalError)
-_SESSION_ERRORS = error_responses(UnknownSessionError, InvalidInputError)
-_SAMPLE_ERRORS = error_responses(MalformedJSONError, InvalidInputError, NonFiniteEstimateError,
-                                 UnknownSessionError, BatchTooLargeError, BackloggedError,
-                                 ShuttingDownError, InternalError)
+_CREATE_ERRORS = error_responses(*WRITE_ERRORS, MalformedJSONError, InvalidInputError,
+                                 InvalidParamsError, SessionExistsError, TooManySessionsError,
+                                 ModelNotLoadedError, ShuttingDownError, InternalError)
+_SESSION_ERRORS = error_responses(*READ_ERRORS, UnknownSessionError, InvalidInputError)
+_DELETE_ERRORS = error_responses(*WRITE_ERRORS, UnknownSessionError, InvalidInputError)
+_SAMPLE_ERRORS = error_responses(*WRITE_ERRORS, MalformedJSONError, InvalidInputError,
+                                 NonFiniteEstimateError, UnknownSessionError, BatchTooLargeError,
+                                 BackloggedError, ShuttingDownError, InternalError)
 
 
 def _which(v: object) -> str:
@@ -60,28 +66,46 @@ SamplesBody = Annotated[
 ]
 
 
-@router.post("", status_code=201, response_model=SessionOut, responses=_CREATE_ERRORS)
-async def create_session(store: StoreDep, body: SessionCreate | None = None) -> JSONResponse:
-    """Open a session on a backend (``meta_filter``, ``ekf``, ``ekf_augmented``)."""
+_CREATE = TypeAdapter(SessionCreate)
+
+
+@router.post("", status_code=201, response_model=SessionOut, responses=_CREATE_ERRORS,
+             operation_id="create_session",
+             openapi_extra={"requestBody": {"required": False, "content": {
+                 "application/json": {"schema": SessionCreate.model_json_schema()}}}})
+async def create_session(request: Request, store: StoreDep, who: WriterDep) -> JSONResponse:
+    """Open a session on a backend (``meta_filter``, ``ekf``, ``ekf_augmented``). With keys,
+    its id is ``<tenant>.<session_id>`` (the caller's tenant; ``<tenant>.<uuid4 hex>``
+    without ``session_id``), as the answer says."""
+    raw = await request.body()
+    try:
+        body = _CREATE.validate_json(raw) if raw.strip() else None
+    except ValidationError as exc:
+        raise from_validation(exc.errors()) from None
     body = body or SessionCreate()
-    s = await store.opened(store.create(body.backend, body.params, body.session_id))
+    s = await store.opened(store.create(body.backend, body.params, body.session_id,
+                                        tenant=who.tenant))
     return JSONResponse(s.describe(), status_code=201)
 
 
-@router.get("", response_model=SessionList)
-async def list_sessions(store: StoreDep) -> dict:
-    return {"sessions": store.ids()}
+@router.get("", response_model=SessionList, responses=error_responses(*READ_ERRORS),
+            operation_id="list_sessions")
+async def list_sessions(store: StoreDep, who: ReaderDep) -> dict:
+    """The ids of the caller's sessions (an admin's: every session)."""
+    return {"sessions": store.ids(who.scope)}
 
 
-@router.get("/{session_id}", response_model=SessionInfo, responses=_SESSION_ERRORS)
-async def get_session(session_id: str, store: StoreDep) -> JSONResponse:
+@router.get("/{session_id}", response_model=SessionInfo, responses=_SESSION_ERRORS,
+            operation_id="get_session")
+async def get_session(session_id: str, store: StoreDep, who: ReaderDep) -> JSONResponse:
     """Session info and its last estimate ``x_hat[k|k]`` with ``x_std``."""
-    return JSONResponse(store.get(session_id).info())
+    return JSONResponse(store.get(session_id, who.scope).info())
 
 
-@router.delete("/{session_id}", status_code=204, responses=_SESSION_ERRORS)
-async def delete_session(session_id: str, store: StoreDep) -> Response:
-    store.delete(session_id)
+@router.delete("/{session_id}", status_code=204, responses=_DELETE_ERRORS,
+               operation_id="delete_session")
+async def delete_session(session_id: str, store: StoreDep, who: WriterDep) -> Response:
+    store.delete(session_id, who.scope)
     return Response(status_code=204)
 
 
@@ -99,10 +123,10 @@ def _samples_schema() -> dict:
 
 
 @router.post("/{session_id}/samples", response_model=EstimateOut | EstimatesOut,
-             responses=_SAMPLE_ERRORS,
+             responses=_SAMPLE_ERRORS, operation_id="post_samples",
              openapi_extra={"requestBody": {"required": True, "content": {
                  "application/json": {"schema": _samples_schema()}}}})
-async def post_samples(session_id: str, request: Request) -> JSONResponse:
+async def post_samples(session_id: str, request: Request, who: WriterDep) -> JSONResponse:
     """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
     ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied.
 
@@ -110,11 +134,13 @@ async def post_samples(session_id: str, request: Request) -> JSONResponse:
     the OpenAPI document describes; the answers and errors are the same either way).
     """
     return JSONResponse(await apply_samples(request.app.state.store, session_id,
-                                            await request.body()))
+                                            await request.body(), who.scope))
 
 
-async def apply_samples(store: SessionStore, session_id: str, raw: bytes) -> dict:
+async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
+                        scope: str | None = None) -> dict:
     """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
+    ``scope``: the caller's (its access was checked before: a writer).
 
     The body is parsed and validated in one pass by pydantic-core (the hot path: FastAPI's
     own body machinery costs more than an EKF step).
@@ -126,7 +152,7 @@ async def apply_samples(store: SessionStore, session_id: str, raw: bytes) -> dic
     samples = body.samples if isinstance(body, SampleBatch) else [body]
     U = np.array([s.u for s in samples])  # (n, 2)
     Y = np.array([s.y for s in samples])  # (n, 1)
-    job = store.submit(store.get(session_id), U, Y, "http")
+    job = store.submit(store.get(session_id, scope), U, Y, "http")
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
     if isinstance(body, SampleBatch):
         return {"estimates": [estimate_dict(e) for e in estimates]}
