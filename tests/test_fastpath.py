@@ -28,7 +28,7 @@ def _client(fast: bool) -> TestClient:
     app = create_app(settings)
     if not fast:
         app.user_middleware = [m for m in app.user_middleware if m.cls is not SamplesFastPath]
-    return TestClient(app)
+    return TestClient(app, client=("127.0.0.1", 50000))  # loopback: served without keys
 
 
 def _exchange(c: TestClient) -> list:
