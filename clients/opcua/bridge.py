@@ -51,6 +51,7 @@ class PlantCounters:
     samples: int = 0
     late: int = 0  # ticks taken more than half a period after their time
     written: int = 0  # estimates written to the plant's nodes
+    writes_dropped: int = 0  # estimates not written: the server was away for too long
     gaps: Counter = field(default_factory=Counter)  # reason -> ticks
 
 
@@ -120,18 +121,22 @@ class PlantRunner:
         return {"state": state, "ticks": c.ticks, "samples": c.samples,
                 "gaps": sum(c.gaps.values()), "gap_reasons": dict(c.gaps), "late": c.late,
                 "answered": s.counters.answered, "written": c.written,
+                "writes_dropped": c.writes_dropped,
                 "unanswered": s.counters.unanswered, "dropped": s.counters.dropped,
                 "refused": s.counters.refused, "buffered": s.buffered,
                 "session_recreated": s.counters.recreated,
                 "last_gap": self.last_gap.describe() if self.last_gap else None}
 
     def _queue(self, items: list, source_time: float | None, t_tick: float | None) -> None:
-        if items:
-            if len(self._writes) >= self.cfg.buffer:
-                self._writes.popleft()
-                self.link.counters.write_errors += 1
-            self._writes.append((items, source_time, t_tick))
-            self._wake.set()
+        if not items:
+            return
+        if t_tick is None and self._writes and self._writes[-1][2] is None:
+            self._writes.pop()  # a status not written yet is superseded by this one
+        if len(self._writes) >= self.cfg.buffer:  # the plant's server is away for long
+            self._writes.popleft()
+            self.counters.writes_dropped += 1
+        self._writes.append((items, source_time, t_tick))
+        self._wake.set()
 
     def idle(self) -> bool:
         return not self._writes and not self.session.buffered
@@ -143,12 +148,20 @@ class PlantRunner:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            items, source_time, t_tick = self._writes.popleft()
+            if not self.link.connected:  # keep them, in order, until the server is back
+                await self.link.up.wait()
+                continue
+            job = self._writes.popleft()
+            items, source_time, t_tick = job
             try:
                 ok = await self.link.write(items, source_time)
             except Exception:  # never let one write stop the plant's writes
                 log.exception("plant %s: write failed", self.plant.session)
                 ok = False
+            if ok is None:  # not connected after all: written when it is back
+                self._writes.appendleft(job)
+                await asyncio.sleep(0.05)  # the link's own loop notices the loss meanwhile
+                continue
             if ok and t_tick is not None:
                 self.counters.written += 1
                 self.latencies.append(time.monotonic() - t_tick)

@@ -178,9 +178,10 @@ class PlantServer:
         for i in range(self.n):
             obj = await folder.add_object(ua.NodeId(f"Plant{i + 1}", self.ns), f"Plant{i + 1}")
             for name in READ_NODES:
-                await obj.add_variable(ua.NodeId(f"Plant{i + 1}.{name}", self.ns), name,
-                                       ua.Variant(),
-                                       datatype=ua.NodeId(ua.ObjectIds.Double))
+                v = await obj.add_variable(ua.NodeId(f"Plant{i + 1}.{name}", self.ns), name,
+                                           ua.Variant(), datatype=ua.NodeId(ua.ObjectIds.Double))
+                await v.write_value(ua.DataValue(StatusCode=ua.StatusCode(
+                    ua.StatusCodes.BadWaitingForInitialData)))  # no sample yet
             for name, vt in WRITE_NODES.items():
                 v = await obj.add_variable(ua.NodeId(f"Plant{i + 1}.{name}", self.ns), name,
                                            ua.Variant(), datatype=ua.NodeId(vt.value))

@@ -45,7 +45,7 @@ class LinkCounters:
     disconnects: int = 0
     notifications: int = 0
     writes: int = 0  # write requests that succeeded
-    write_errors: int = 0  # nodes whose write failed (or requests while disconnected)
+    write_errors: int = 0  # node writes the server refused
 
 
 class _Handler:
@@ -82,6 +82,7 @@ class ServerLink:
         self.counters = LinkCounters()
         self.client: Client | None = None
         self.connected = False
+        self.up = asyncio.Event()  # set while connected
         self.generation = 0
         self.last_error = ""
         self.stamp_writes = True  # False once the server refused a written source timestamp
@@ -130,6 +131,7 @@ class ServerLink:
                 await self._check_nodes(client)
                 await self._subscribe(client)
                 self.connected = True
+                self.up.set()
                 self.counters.connects += 1
                 if self.last_error:
                     log.info("%s: connected", self.url)
@@ -149,6 +151,7 @@ class ServerLink:
             if self.connected:
                 self.counters.disconnects += 1
             self.connected = False
+            self.up.clear()
             self.generation += 1  # notifications of this client are ignored from now on
             self._mark_disconnected()
             await self._close(client)
@@ -202,16 +205,17 @@ class ServerLink:
 
     # --- writes -----------------------------------------------------------------------------
 
-    async def write(self, items: list[tuple[str, object]], source_time: float | None) -> bool:
+    async def write(self, items: list[tuple[str, object]],
+                    source_time: float | None) -> bool | None:
         """Write ``(node, value)`` pairs in one request, stamped with ``source_time`` (Unix
-        [s]; None: no source timestamp). False (counted) when not connected or refused."""
+        [s]; None: no source timestamp). True: written; False: the server refused a node
+        (counted; that node is not written again); None: not connected, write it later."""
         client = self.client
         items = [(n, v) for n, v in items if n not in self.missing]
         if not items:
             return True
         if client is None or not self.connected:
-            self.counters.write_errors += len(items)
-            return False
+            return None
         ts = None
         if source_time is not None and self.stamp_writes:
             ts = datetime.fromtimestamp(source_time, UTC)
@@ -222,10 +226,12 @@ class ServerLink:
         try:
             results = await client.uaclient.write_attributes(
                 [ua.NodeId.from_string(n) for n, _ in items], dvs, ua.AttributeIds.Value)
-        except Exception as exc:
-            self.counters.write_errors += len(items)
+        except Exception as exc:  # the connection broke: the run loop sees it too
             log.debug("%s: write failed: %r", self.url, exc)
-            return False
+            if isinstance(exc, ua.UaStatusCodeError) and self.connected:
+                self.counters.write_errors += len(items)
+                return False  # a refusal of the whole request, not a broken connection
+            return None
         bad = [(n, r.name) for (n, _), r in zip(items, results, strict=True) if not r.is_good()]
         if ts is not None and any(why == "BadWriteNotSupported" for _, why in bad):
             log.warning("%s: the server does not take source timestamps on writes: estimates "

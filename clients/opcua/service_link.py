@@ -283,12 +283,14 @@ class PlantSession:
         if applied:
             self.counters.unanswered += applied
             est = info.get("estimate")
-            if est and int(est.get("k", -2)) == k:  # the last one can still be written
+            recovered = bool(est and int(est.get("k", -2)) == k)
+            if recovered:  # the last one's estimate is still the session's: write it
                 self.counters.unanswered -= 1
                 self.counters.answered += 1
                 await self.on_answers([_answer(batch[applied - 1], est)])
             log.warning("plant %s: %d sample(s) were applied without an answer reaching the "
-                        "bridge; not sent again", self.sid, applied)
+                        "bridge; not sent again (%d estimate(s) lost%s)", self.sid, applied,
+                        applied - recovered, ", the last read back" if recovered else "")
 
     # --- backoff ----------------------------------------------------------------------------
 
