@@ -144,9 +144,9 @@ class ServerLink:
             except Exception as exc:
                 why = security.explain(exc, self.url, self.cfg.security)
                 slow = why is not None
-                why = why or f"cannot connect: {type(exc).__name__}: {exc}"[:400]
+                why = why or f"{self.url}: cannot connect: {type(exc).__name__}: {exc}"[:400]
                 if why != self.last_error:
-                    (log.error if slow else log.warning)("%s: %s", self.url, why)
+                    (log.error if slow else log.warning)("%s", why)
                 self.last_error = why
             if self.connected:
                 self.counters.disconnects += 1

@@ -82,6 +82,9 @@ def explain(exc: BaseException, url: str, sec: Security) -> str | None:
                 "password (password_env / password_file)")
     if isinstance(exc, ua.uaerrors.BadSecurityPolicyRejected | ua.uaerrors.BadSecurityModeRejected):
         return f"{url} rejected the security policy {sec.policy} {sec.mode}"
+    if not sec.encrypted and "No matching endpoints" in str(exc):
+        return (f"{url} offers no unencrypted endpoint: give the map a [security] table "
+                "(certificate, private_key, server_certificate; see docs/opcua.md)")
     return None
 
 
