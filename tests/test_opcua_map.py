@@ -1,0 +1,144 @@
+"""The bridge's map file (every mistake is an error that names the key) and its sampling rule
+(the reading in force at the tick's time; gaps for Bad, stale, missing and non-numbers)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT
+
+from clients.opcua import sampling
+from clients.opcua.mapfile import MapError, Secret, load, parse
+
+PLANT = """
+[[plant]]
+session = "evap-7"
+backend = "ekf"
+u = ["ns=2;s=P7.P100", {node = "ns=2;s=P7.F200", scale = 16.5, offset = 1.0}]
+y = ["ns=2;s=P7.P2"]
+x_hat = ["ns=2;s=P7.X2_hat", "ns=2;s=P7.P2_hat"]
+"""
+BRIDGE = '[bridge]\nserver = "opc.tcp://127.0.0.1:4840"\nservice = "http://127.0.0.1:8000"\n'
+
+
+def _load(tmp_path, text: str):
+    path = tmp_path / "map.toml"
+    path.write_text(text)
+    return load(path)
+
+
+def test_a_minimal_map(tmp_path):
+    cfg = _load(tmp_path, BRIDGE + PLANT)
+    p = cfg.plants[0]
+    assert (cfg.period_s, cfg.stale_s, cfg.buffer, cfg.security.policy) == (1.0, 5.0, 3600,
+                                                                              "None")
+    assert p.u[1].node == "ns=2;s=P7.F200" and (p.u[1].scale, p.u[1].offset) == (16.5, 1.0)
+    assert p.server == "opc.tcp://127.0.0.1:4840" and p.x_std is None and p.stale_s == 5.0
+
+
+@pytest.mark.parametrize("text, message", [
+    (BRIDGE.replace("server", "sever") + PLANT, "unknown key(s) sever"),
+    (BRIDGE + PLANT.replace('"ekf"', '"kalman"'), "backend = 'kalman'"),
+    (BRIDGE + PLANT.replace('y = ["ns=2;s=P7.P2"]', 'y = []'), "y: a list of 1 node"),
+    (BRIDGE + PLANT.replace('"ns=2;s=P7.P2"]', '"P7.P2 on ns 2"]'), "not an OPC UA node id"),
+    (BRIDGE + PLANT.replace("scale = 16.5", "scale = 0"), "scale = 0"),
+    (BRIDGE + PLANT.replace('"evap-7"', '"evap/7"'), "session = 'evap/7'"),
+    (BRIDGE + PLANT + PLANT, "session 'evap-7' is mapped twice"),
+    (BRIDGE + PLANT.replace("P7.X2_hat", "P7.P2"), "used twice: ns=2;s=P7.P2"),
+    (BRIDGE.replace("http://127.0.0.1:8000", "tcp/127.0.0.1:7447") + PLANT, "Zenoh endpoint"),
+    (BRIDGE.replace("127.0.0.1:8000", "10.1.2.3:8000") + 'api_key = "k"\n' + PLANT,
+     "in clear to 10.1.2.3"),
+    (BRIDGE + "period_s = 0\n" + PLANT, "period_s = 0: must be > 0"),
+    (BRIDGE, "no [[plant]] table"),
+    (BRIDGE + '[security]\ncertificate = "c.der"\nprivate_key = "k.pem"\n' + PLANT,
+     "needs server_certificate"),
+    (BRIDGE + '[security]\nuser = "bridge"\n' + PLANT, "user and password"),
+    (BRIDGE + '[security]\nuser = "bridge"\npassword_env = "EVAP_NOT_SET_ANYWHERE"\n' + PLANT,
+     "EVAP_NOT_SET_ANYWHERE is not set"),
+    (BRIDGE.replace("127.0.0.1:4840", "10.1.2.3:4840")
+     + '[security]\nuser = "bridge"\npassword = "pw"\n' + PLANT, "without encryption"),
+    ("[bridge\n", "not valid TOML"),
+])
+def test_mistakes_are_errors_that_say_where(tmp_path, text, message):
+    with pytest.raises(MapError) as e:
+        _load(tmp_path, text)
+    assert message in str(e.value)
+    assert str(tmp_path / "map.toml") in str(e.value)
+
+
+def test_secrets_never_print(tmp_path):
+    os.environ["EVAP_TEST_MAP_KEY"] = "sk-very-secret"
+    try:
+        cfg = _load(tmp_path, BRIDGE + 'api_key_env = "EVAP_TEST_MAP_KEY"\n' + PLANT)
+    finally:
+        del os.environ["EVAP_TEST_MAP_KEY"]
+    assert cfg.api_key.reveal() == "sk-very-secret"
+    assert "sk-very-secret" not in repr(cfg) and "sk-very-secret" not in str(Secret("x"))
+
+
+def test_the_cli_refuses_a_bad_map_with_exit_2(tmp_path):
+    path = tmp_path / "map.toml"
+    path.write_text(BRIDGE + PLANT.replace('"ekf"', '"kalman"'))
+    r = subprocess.run([sys.executable, "-m", "clients.opcua_bridge", str(path)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "backend = 'kalman'" in r.stderr
+
+
+# --- sampling -------------------------------------------------------------------------------
+
+def _plant(stale_s: float = 5.0):
+    return parse({"bridge": {"server": "opc.tcp://127.0.0.1:4840", "stale_s": stale_s},
+                  "plant": [{"session": "p", "u": ["ns=2;s=a", {"node": "ns=2;s=b",
+                                                                "scale": 2.0, "offset": -1.0}],
+                             "y": ["ns=2;s=c"], "x_hat": ["ns=2;s=d", "ns=2;s=e"]}]},
+                 ROOT / "map.toml").plants[0]
+
+
+def _histories(readings: dict[str, list[tuple]]) -> dict[str, sampling.NodeHistory]:
+    out = {}
+    for node, rs in readings.items():
+        h = sampling.NodeHistory()
+        for received, value, status in rs:
+            h.add(sampling.Reading(received, value, status == "Good", status, 1000.0 + received))
+        out[node] = h
+    return out
+
+
+def test_a_tick_takes_the_readings_in_force_at_its_time():
+    p = _plant()
+    h = _histories({"ns=2;s=a": [(0.0, 190.0, "Good"), (1.5, 200.0, "Good")],
+                    "ns=2;s=b": [(0.2, 100.0, "Good")],
+                    "ns=2;s=c": [(0.1, 49.0, "Good"), (1.2, 50.0, "Good")]})
+    # A late tick (its time 1.0, taken after the readings of 1.2 and 1.5 arrived) takes the
+    # values of time 1.0; the next tick (2.0) the newer ones.
+    s1 = sampling.take(p, h, 1.0, 1001.0)
+    s2 = sampling.take(p, h, 2.0, 1002.0)
+    assert (s1.u, s1.y, s1.source_time) == ((190.0, 2.0 * 100.0 - 1.0), (49.0,), 1000.2)
+    assert (s2.u, s2.y, s2.source_time) == ((200.0, 199.0), (50.0,), 1001.5)
+
+
+@pytest.mark.parametrize("readings, t_wall, reason", [
+    ({"ns=2;s=c": []}, 1001.0, "no_value"),
+    ({"ns=2;s=c": [(0.0, None, "BadSensorFailure")]}, 1001.0, "bad_quality"),
+    ({"ns=2;s=c": [(0.0, 49.0, "UncertainLastUsableValue")]}, 1001.0, "bad_quality"),
+    ({"ns=2;s=c": [(0.0, 49.0, "Good")]}, 1005.5, "stale"),
+    ({"ns=2;s=c": [(0.0, "49", "Good")]}, 1001.0, "not_a_number"),
+    ({"ns=2;s=c": [(0.0, float("nan"), "Good")]}, 1001.0, "not_a_number"),
+    ({"ns=2;s=c": [(0.0, True, "Good")]}, 1001.0, "not_a_number"),
+    ({"ns=2;s=c": [(0.0, None, sampling.DISCONNECTED)]}, 1001.0, "plant_disconnected"),
+])
+def test_gaps(readings, t_wall, reason):
+    good = {"ns=2;s=a": [(0.0, 190.0, "Good")], "ns=2;s=b": [(0.0, 100.0, "Good")]}
+    got = sampling.take(_plant(), _histories({**good, **readings}), 1.0, t_wall)
+    assert isinstance(got, sampling.Gap) and got.reason == reason
+
+
+def test_stale_off_and_a_scale_that_overflows():
+    p = _plant(stale_s=0.0)
+    h = _histories({"ns=2;s=a": [(0.0, 190.0, "Good")], "ns=2;s=b": [(0.0, 1e308, "Good")],
+                    "ns=2;s=c": [(0.0, 49.0, "Good")]})
+    got = sampling.take(p, h, 1.0, 1e9)  # very old values: no staleness when stale_s = 0
+    assert isinstance(got, sampling.Gap) and got.reason == "not_a_number"  # 2 * 1e308
