@@ -1,0 +1,237 @@
+"""The live replicas, as one replica sees them: Zenoh liveliness behind a router (SPEC 9).
+
+Each replica declares the liveliness token ``evap/@replicas/<id>`` and watches
+``evap/@replicas/*`` with a liveliness subscriber (with history). The router withdraws a
+token when its replica closes its session (SIGTERM: at once), when the link drops (SIGKILL:
+the kernel closes the socket) or when the replica's lease lapses (it froze). The set of
+live ids is the :class:`View`; its ``epoch`` grows by one on every change.
+:class:`Membership` answers :class:`service.placement.Placement` from the view: a session's
+owner is the rendezvous winner among the live replicas (:mod:`.ownership`).
+
+Start (:meth:`Membership.start`), in this order, so that no change is missed and none is
+applied twice: the subscriber; a liveliness get of ``evap/@replicas/*`` (the replicas live
+now; a reply for our own id means another process has it: refused, nothing declared);
+then our token. ``start`` returns with every replica that answered the get in the view.
+
+Threads: the subscriber callback runs on a Zenoh thread. It only reads the key and kind
+and hands them to the asyncio loop with ``loop.call_soon_threadsafe``; it never blocks and
+never calls Zenoh. The view changes, and ``on_change`` runs, on the loop only.
+
+The epoch is this replica's own counter (not agreed between replicas); ``View.digest``
+names the member set alike in every process, so two replicas can tell whether they agree.
+
+May import Zenoh, :mod:`.ownership` and the standard library; the core never imports it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from service.cluster.ownership import REPLICA_ID, check_replica_id, owner
+
+log = logging.getLogger("evap.cluster")
+
+REPLICAS_PREFIX = "evap/@replicas/"
+REPLICAS_KEY = REPLICAS_PREFIX + "*"
+MAX_REPLICAS = 256  # tokens beyond this are ignored (and logged): the view stays bounded
+
+
+class ClusterError(Exception):
+    """This replica cannot join as asked; the message says what to change."""
+
+
+class DuplicateReplicaError(ClusterError):
+    """Another live process already holds this replica id."""
+
+
+@dataclass(frozen=True)
+class View:
+    """The live replicas as this replica sees them, and how many changes it has seen."""
+
+    members: frozenset[str]
+    epoch: int
+
+    @property
+    def digest(self) -> str:
+        """A short name of the member set, the same in every process that sees the same set."""
+        return hashlib.blake2b("\n".join(sorted(self.members)).encode(),
+                               digest_size=6).hexdigest()
+
+
+def token_key(replica_id: str) -> str:
+    return REPLICAS_PREFIX + replica_id
+
+
+def client_config(connect: list[str], base: zenoh.Config | None = None) -> zenoh.Config:
+    """A client config for a replica: ``base`` (if any), then client mode, the router's
+    ``connect`` endpoints, no listen endpoints, multicast scouting off."""
+    conf = base or zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def open_client(conf: zenoh.Config, connect: list[str]) -> zenoh.Session:
+    """``zenoh.open(conf)`` for a replica; :class:`ClusterError` that says what to do if no
+    router answers on ``connect``."""
+    if not connect:
+        raise ClusterError("no Zenoh router to connect to: set EVAP_ZENOH_CONNECT to the "
+                           "endpoint of `python -m service.router --listen ...`")
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError "Unable to connect to any of [...]"
+        raise ClusterError(
+            f"cannot reach the Zenoh router at {', '.join(connect)} ({exc}); start it with "
+            "`python -m service.router --listen ENDPOINT` or fix EVAP_ZENOH_CONNECT") from None
+
+
+class Membership:
+    """This replica's token and its view of the others; a :class:`Placement` for the core.
+
+    ``on_change(view, joined, left)`` runs on the event loop after each change (``joined``
+    and ``left`` are sets of ids); it may do anything a loop callback may, but not block.
+    """
+
+    def __init__(self, session: zenoh.Session, replica_id: str, *,
+                 on_change: Callable[[View, frozenset[str], frozenset[str]], None] | None = None,
+                 get_timeout_s: float = 2.0):
+        self.session = session
+        try:
+            self._replica_id = check_replica_id(replica_id)
+        except ValueError as exc:
+            raise ClusterError(str(exc)) from None
+        self.on_change = on_change
+        self.get_timeout_s = get_timeout_s
+        self.view = View(frozenset(), 0)
+        self._seen: dict[str, bool] = {}  # id -> alive, by the subscriber's latest event
+        self._started = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._sub = None
+        self._token = None
+
+    # --- Placement ----------------------------------------------------------------------
+    @property
+    def replica_id(self) -> str:
+        return self._replica_id
+
+    @property
+    def epoch(self) -> int:
+        return self.view.epoch
+
+    def owner(self, session_id: str) -> str:
+        # Our own id is in the view from start to close, so there is always an owner.
+        return owner(session_id, self.view.members) or self._replica_id
+
+    def is_local(self, session_id: str) -> bool:
+        return self.owner(session_id) == self._replica_id
+
+    # --- life cycle ---------------------------------------------------------------------
+    async def start(self) -> View:
+        """Join: subscribe, check that our id is free, declare our token (module docstring).
+
+        :class:`ClusterError` if the session has no router, :class:`DuplicateReplicaError`
+        if another live process holds our id; nothing stays declared after either.
+        """
+        self._loop = asyncio.get_running_loop()
+        if not self.session.info.routers_zid():
+            raise ClusterError("the Zenoh session is not connected to a router: run replicas "
+                               "with EVAP_ZENOH_MODE=client and EVAP_ZENOH_CONNECT=<router>")
+        self._sub = self.session.liveliness().declare_subscriber(
+            REPLICAS_KEY, self._on_token, history=True)
+        try:
+            alive = await asyncio.to_thread(self._live_now)
+            if self._replica_id in alive or self._seen.get(self._replica_id):
+                raise DuplicateReplicaError(
+                    f"replica id {self._replica_id!r} is already live (another process holds "
+                    f"the token {token_key(self._replica_id)}): give each replica its own "
+                    "EVAP_REPLICA_ID, or stop the other one first")
+            self._token = self.session.liveliness().declare_token(token_key(self._replica_id))
+        except BaseException:
+            await asyncio.to_thread(self._sub.undeclare)
+            self._sub = None
+            raise
+        # The get's answers count unless the subscriber has since said otherwise.
+        for rid in alive:
+            self._seen.setdefault(rid, True)
+        self._seen[self._replica_id] = True
+        self._started = True
+        self._update()
+        log.info("replica %s joined: view %s (epoch %d)", self._replica_id,
+                 sorted(self.view.members), self.view.epoch)
+        return self.view
+
+    async def close(self) -> None:
+        """Withdraw our token first (the others see us gone at once), then stop watching."""
+        self._started = False
+        if self._token is not None:
+            await asyncio.to_thread(self._token.undeclare)
+            self._token = None
+        if self._sub is not None:
+            await asyncio.to_thread(self._sub.undeclare)
+            self._sub = None
+        log.info("replica %s withdrew its token", self._replica_id)
+
+    def _live_now(self) -> set[str]:
+        """The ids whose tokens answer a liveliness get now (blocking: run off the loop)."""
+        alive = set()
+        for reply in self.session.liveliness().get(REPLICAS_KEY, timeout=self.get_timeout_s):
+            if reply.ok is not None:
+                rid = str(reply.ok.key_expr).removeprefix(REPLICAS_PREFIX)
+                if REPLICA_ID.fullmatch(rid):
+                    alive.add(rid)
+        return alive
+
+    # --- Zenoh thread -------------------------------------------------------------------
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        """A token appeared or went: hand (id, alive) to the loop; never block, never call
+        Zenoh."""
+        rid = str(sample.key_expr).removeprefix(REPLICAS_PREFIX)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        # RuntimeError: the loop is closed, the process is shutting down.
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._apply, rid, alive)
+
+    # --- event loop ---------------------------------------------------------------------
+    def _apply(self, rid: str, alive: bool) -> None:
+        if not REPLICA_ID.fullmatch(rid):
+            log.warning("ignoring liveliness token %s%s: not a replica id", REPLICAS_PREFIX, rid)
+            return
+        if rid == self._replica_id and not alive and self._started:
+            # Ours cannot lapse while our session is up; a duplicate that started at the same
+            # instant and then left would look like this.
+            log.warning("liveliness said replica %s (this one) is gone; keeping it", rid)
+            return
+        if alive and rid not in self._seen and len(self._seen) >= MAX_REPLICAS:
+            log.error("ignoring replica %s: %d replicas already live", rid, MAX_REPLICAS)
+            return
+        self._seen[rid] = alive
+        if self._started:
+            if not alive:
+                del self._seen[rid]  # kept before start only, to overrule the get's answer
+            self._update()
+
+    def _update(self) -> None:
+        members = frozenset(r for r, alive in self._seen.items() if alive)
+        old = self.view.members
+        if members == old and self.view.epoch:
+            return
+        self.view = View(members, self.view.epoch + 1)
+        joined, left = members - old, old - members
+        if self.view.epoch > 1:
+            log.info("replica %s: view %s (epoch %d; joined %s, left %s)", self._replica_id,
+                     sorted(members), self.view.epoch, sorted(joined), sorted(left))
+        if self.on_change is not None:
+            try:
+                self.on_change(self.view, joined, left)
+            except Exception:  # a listener's bug must not stop the view
+                log.exception("membership on_change failed")

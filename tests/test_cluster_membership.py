@@ -1,0 +1,196 @@
+"""Membership of replicas behind a real router: ``python -m service.router`` and member
+processes (tests/cluster_member.py) in client mode on 127.0.0.1, multicast scouting off,
+killed and stopped with real signals. A short lease (LEASE_MS) comes from Zenoh config files."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, free_port, wait_for
+
+from service.cluster.membership import View
+from service.cluster.ownership import owner
+
+LEASE_MS = 1000
+MARGIN_S = 2.0  # the issue's bound for a lapse: lease + 2 s
+N_SIDS = 32
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def write_config(path: Path, lease_ms: int) -> Path:
+    path.write_text(json.dumps({"transport": {"link": {"tx": {"lease": lease_ms}}}}))
+    return path
+
+
+class Proc:
+    """A child process whose stdout JSON lines are collected by a reader thread."""
+
+    def __init__(self, args: list[str], log: Path):
+        self.log = log
+        self.lines: list[dict] = []
+        self.proc = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                                     stderr=log.open("wb"), text=True)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                self.lines.append(json.loads(line))
+            except json.JSONDecodeError:
+                self.lines.append({"text": line.strip()})
+
+    def views(self) -> list[dict]:
+        return [x for x in self.lines if "epoch" in x]
+
+    def view(self) -> dict | None:
+        views = self.views()
+        return views[-1] if views else None
+
+    def has_view(self, members: set[str]) -> bool:
+        if self.proc.poll() is not None and not self._reader.is_alive():
+            raise AssertionError(f"{self.proc.args} exited: {self.lines}\n{self.stderr()}")
+        v = self.view()
+        return v is not None and set(v["members"]) == members
+
+    def stderr(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)  # in case a test froze it
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._reader.join(5)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A router with a short lease, and a factory of members connected to it."""
+    tmp = tmp_path_factory.mktemp("cluster")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    short = write_config(tmp / "short.json5", LEASE_MS)
+    router = Proc([sys.executable, "-m", "service.router", "--listen", endpoint,
+                   "--config", str(short)], tmp / "router.log")
+    wait_for(lambda: any("listening on" in x.get("text", "") for x in router.lines),
+             timeout=30, what="the router")
+    procs: list[Proc] = []
+
+    def member(rid: str, lease_ms: int = LEASE_MS, connect: str = endpoint) -> Proc:
+        conf = write_config(tmp / f"lease{lease_ms}.json5", lease_ms)
+        procs.append(Proc([sys.executable, "tests/cluster_member.py", "--id", rid,
+                           "--connect", connect, "--config", str(conf),
+                           "--sessions", str(N_SIDS)], tmp / f"member-{len(procs)}.log"))
+        return procs[-1]
+
+    yield member
+    for p in procs:
+        p.stop()
+    router.stop()
+
+
+def converge(members: list[Proc], ids: set[str], timeout: float = 30.0) -> None:
+    wait_for(lambda: all(m.has_view(ids) for m in members), timeout=timeout,
+             what=f"every member to see {sorted(ids)}")
+
+
+def epochs_grow(m: Proc) -> bool:
+    epochs = [v["epoch"] for v in m.views()]
+    return epochs == list(range(1, len(epochs) + 1))  # one per change, none skipped
+
+
+def lapse_time(survivors: list[Proc], ids: set[str], timeout: float) -> float:
+    t0 = time.monotonic()
+    converge(survivors, ids, timeout=timeout)
+    return time.monotonic() - t0
+
+
+def test_three_processes_converge_and_agree_on_owners(cluster):
+    a, b, c = cluster("a"), cluster("b"), cluster("c")
+    converge([a, b, c], {"a", "b", "c"})
+    expected = [owner(f"s{i}", ["a", "b", "c"]) for i in range(N_SIDS)]
+    digest = View(frozenset("abc"), 1).digest
+    for m in (a, b, c):
+        assert m.view()["owners"] == expected  # every process names the same owners
+        assert m.view()["digest"] == digest
+        assert epochs_grow(m)
+    assert set(expected) == {"a", "b", "c"}  # 32 sessions: each replica owns some
+    for m in (a, b, c):
+        m.stop()
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
+def test_a_dead_or_frozen_replica_lapses_within_lease_and_margin(cluster, how):
+    """SIGKILL: the kernel closes its link; SIGSTOP: it freezes with the link open, so only
+    the lease (LEASE_MS, announced by the member) can tell the router it is gone."""
+    a, b, c = cluster(f"a-{how}"), cluster(f"b-{how}"), cluster(f"c-{how}")
+    all_ids = {f"a-{how}", f"b-{how}", f"c-{how}"}
+    converge([a, b, c], all_ids)
+    before = {m: m.view()["epoch"] for m in (a, b)}
+    c.proc.send_signal(getattr(signal, how))
+    elapsed = lapse_time([a, b], all_ids - {f"c-{how}"}, timeout=LEASE_MS / 1000 + MARGIN_S)
+    for m in (a, b):
+        assert m.view()["epoch"] == before[m] + 1
+        assert f"c-{how}" not in m.view()["owners"]
+        assert epochs_grow(m)
+    print(f"{how}: lapsed after {elapsed:.2f} s (lease {LEASE_MS} ms)")
+    c.proc.kill()
+    for m in (a, b, c):
+        m.stop()
+
+
+def test_sigterm_withdraws_the_token_at_once(cluster):
+    """The member announces a 30 s lease: seen gone well before it could lapse, it withdrew."""
+    a, b = cluster("a-term"), cluster("b-term", lease_ms=30_000)
+    converge([a, b], {"a-term", "b-term"})
+    b.proc.send_signal(signal.SIGTERM)
+    elapsed = lapse_time([a], {"a-term"}, timeout=10.0)
+    assert b.proc.wait(10) == 0
+    assert {"withdrawn": True} in b.lines
+    print(f"SIGTERM: gone after {elapsed:.2f} s (lease 30 s)")
+    a.stop()
+
+
+def test_a_duplicate_replica_id_is_refused(cluster):
+    a = cluster("dup")
+    converge([a], {"dup"})
+    twin = cluster("dup")
+    assert twin.proc.wait(30) == 2
+    twin.stop()
+    (refusal,) = [x["error"] for x in twin.lines if "error" in x]
+    assert "'dup' is already live" in refusal and "EVAP_REPLICA_ID" in refusal
+    assert len(a.views()) == 1 and a.has_view({"dup"})  # the first one never saw a change
+    # The refused twin declared nothing: a third member sees only the first.
+    other = cluster("other")
+    converge([a, other], {"dup", "other"})
+    a.stop()
+    other.stop()
+
+
+def test_an_unreachable_router_is_refused(cluster):
+    m = cluster("lonely", connect=f"tcp/127.0.0.1:{free_port()}")  # nothing listens there
+    assert m.proc.wait(30) == 2
+    m.stop()
+    (refusal,) = [x["error"] for x in m.lines if "error" in x]
+    assert "cannot reach the Zenoh router" in refusal and "service.router" in refusal
+
+
+@pytest.mark.parametrize("rid", ["a/b", "*", ""])
+def test_an_invalid_replica_id_is_refused(cluster, rid):
+    m = cluster(rid)
+    assert m.proc.wait(30) == 2
+    m.stop()
+    (refusal,) = [x["error"] for x in m.lines if "error" in x]
+    assert "is not valid" in refusal and "EVAP_REPLICA_ID" in refusal
