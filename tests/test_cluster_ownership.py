@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import random
-import struct
 
 import pytest
 from scipy import stats
@@ -21,10 +20,9 @@ def session_ids(n: int, seed: int) -> list[str]:
 
 
 def weight(sid: str, rid: str) -> int:
-    """The documented score, written again from the docstring: BLAKE2b-64 of
-    len(sid) (u32 big-endian) || sid || rid, read big-endian."""
-    raw = struct.pack(">I", len(sid.encode())) + sid.encode() + rid.encode()
-    return int(hashlib.blake2b(raw, digest_size=8).hexdigest(), 16)
+    """The documented score, written again from the docstring: the first 8 bytes of
+    BLAKE2b-512 (OpenSSL's blake2b512) of "sid/rid", read big-endian."""
+    return int(hashlib.new("blake2b512", f"{sid}/{rid}".encode()).hexdigest()[:16], 16)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7])
@@ -45,10 +43,6 @@ def test_owner_depends_on_the_set_only():
         rng.shuffle(shuffled)
         assert owner(sid, shuffled) == owner(sid, REPLICAS) == owner(sid, set(REPLICAS))
     assert owner("s", []) is None
-
-
-def test_length_prefix_keeps_split_points_apart():
-    assert score("ab", "c") != score("a", "bc")
 
 
 @pytest.mark.parametrize("n", [2, 3, 5])

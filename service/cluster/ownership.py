@@ -6,11 +6,12 @@ same set of live replicas therefore agree on every owner without talking to each
 replica that leaves gives up only its own sessions (each to its runner-up), and one that
 joins takes about 1/n of them, from every other replica alike.
 
-The score is the first 8 bytes of BLAKE2b over ``len(sid) || sid || rid`` (the length, 4
-bytes big-endian, keeps ``("ab", "c")`` and ``("a", "bc")`` apart), read as a big-endian
-unsigned integer: the same in every process and on every machine, unlike Python's salted
-``hash()``. Ties (probability 2^-64 per pair) go to the greater replica id, so the owner is a
-function of the set alone.
+The score is the first 8 bytes of BLAKE2b-512 over ``"<session id>/<replica id>"``, read as
+a big-endian unsigned integer: the same in every process and on every machine, unlike
+Python's salted ``hash()``. A replica id never holds a '/', so the text names the pair
+unambiguously. BLAKE2b-512 is OpenSSL's ``blake2b512``, so HAProxy computes the same owner
+(``deploy/evap_owner.lua``). Ties (probability 2^-64 per pair) go to the greater replica id,
+so the owner is a function of the set alone.
 
 Pure functions of strings: imports nothing of the service, of Zenoh or of asyncio.
 """
@@ -36,12 +37,8 @@ def check_replica_id(replica_id: str) -> str:
 
 def score(session_id: str, replica_id: str) -> int:
     """The rendezvous weight of ``replica_id`` for ``session_id``: an unsigned 64-bit int."""
-    sid = session_id.encode()
-    h = hashlib.blake2b(digest_size=8)
-    h.update(len(sid).to_bytes(4, "big"))
-    h.update(sid)
-    h.update(replica_id.encode())
-    return int.from_bytes(h.digest(), "big")
+    digest = hashlib.blake2b(f"{session_id}/{replica_id}".encode()).digest()  # 64 bytes
+    return int.from_bytes(digest[:8], "big")
 
 
 def owner(session_id: str, replicas: Iterable[str]) -> str | None:
