@@ -25,8 +25,8 @@ N_SIDS = 32
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def write_config(path: Path, lease_ms: int) -> Path:
-    path.write_text(json.dumps({"transport": {"link": {"tx": {"lease": lease_ms}}}}))
+def write_config(path: Path, lease_ms: int, **more) -> Path:
+    path.write_text(json.dumps({"transport": {"link": {"tx": {"lease": lease_ms}}}, **more}))
     return path
 
 
@@ -78,12 +78,14 @@ class Proc:
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    """A router with a short lease, and a factory of members connected to it."""
+    """A router, and a factory of members connected to it. The router announces a long lease
+    (30 s): how soon a frozen member is seen gone is the member's own announced lease. Its
+    config turns timestamping off, which service.router overrules."""
     tmp = tmp_path_factory.mktemp("cluster")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    short = write_config(tmp / "short.json5", LEASE_MS)
+    long = write_config(tmp / "router.json5", 30_000, timestamping={"enabled": False})
     router = Proc([sys.executable, "-m", "service.router", "--listen", endpoint,
-                   "--config", str(short)], tmp / "router.log")
+                   "--config", str(long)], tmp / "router.log")
     wait_for(lambda: any("listening on" in x.get("text", "") for x in router.lines),
              timeout=30, what="the router")
     procs: list[Proc] = []
@@ -95,6 +97,7 @@ def cluster(tmp_path_factory):
                            "--sessions", str(N_SIDS)], tmp / f"member-{len(procs)}.log"))
         return procs[-1]
 
+    member.endpoint = endpoint
     yield member
     for p in procs:
         p.stop()
@@ -194,3 +197,40 @@ def test_an_invalid_replica_id_is_refused(cluster, rid):
     m.stop()
     (refusal,) = [x["error"] for x in m.lines if "error" in x]
     assert "is not valid" in refusal and "EVAP_REPLICA_ID" in refusal
+
+
+def test_the_router_stamps_samples_alike_for_every_subscriber(cluster):
+    """A new owner can tell which samples its predecessor applied by the router's stamps."""
+    import zenoh
+
+    from service.cluster.membership import client_config
+
+    got: dict[str, list[tuple[str, str]]] = {"a": [], "b": []}
+    replicas = [zenoh.open(client_config([cluster.endpoint])) for _ in got]
+    plant = zenoh.open(client_config([cluster.endpoint]))
+    try:
+        subs = [z.declare_subscriber(
+            "evap/*/samples",
+            lambda x, seen=seen: seen.append((str(x.key_expr), str(x.timestamp))))
+            for z, seen in zip(replicas, got.values(), strict=True)]
+
+        def both_subscribed() -> bool:
+            plant.put("evap/probe/samples", b"{}")
+            return all(got.values())
+
+        wait_for(both_subscribed, timeout=10, what="both subscribers")
+        for _ in range(20):
+            plant.put("evap/x/samples", b"{}")
+
+        def stamps(name: str) -> list[str]:
+            return [t for k, t in got[name] if k == "evap/x/samples"]
+
+        wait_for(lambda: len(stamps("a")) == len(stamps("b")) == 20, timeout=10,
+                 what="20 samples at both subscribers")
+        assert stamps("a") == stamps("b")
+        assert "None" not in stamps("a") and len(set(stamps("a"))) == 20
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        for z in (*replicas, plant):
+            z.close()

@@ -8,7 +8,10 @@ client's tokens from everyone else. Eclipse's ``zenohd`` with the same settings 
 equivalent.
 
 Always set here, whatever the ``--config`` file says: router mode, the ``--listen``
-endpoints, no outgoing connections, multicast scouting off (it would leave loopback).
+endpoints, no outgoing connections, multicast scouting off (it would leave loopback), and
+timestamping on: the router stamps every sample it carries with one hybrid-logical-clock
+time that every subscriber sees alike, so a replica that takes a session over can tell which
+samples its previous owner had already applied (docs/cluster.md, handoff).
 Everything else (users and passwords, access control, TLS certificates, the lease) comes
 from the ``--config`` Zenoh JSON5 file, unchanged. Endpoints beyond loopback are refused
 unless ``--allow-remote`` is given: such a router should also have users, ACL and TLS in
@@ -80,6 +83,7 @@ def router_config(listen: list[str], config_file: Path | None = None, *,
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", "[]")
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("timestamping/enabled", "true")
     return conf
 
 
