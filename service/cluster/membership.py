@@ -98,8 +98,9 @@ def open_client(conf: zenoh.Config, connect: list[str]) -> zenoh.Session:
 class Membership:
     """This replica's token and its view of the others; a :class:`Placement` for the core.
 
-    ``on_change(view, joined, left)`` runs on the event loop after each change (``joined``
-    and ``left`` are sets of ids); it may do anything a loop callback may, but not block.
+    ``on_change(view, joined, left)`` runs on the event loop for the first view (epoch 1,
+    everyone joined) and after each change (``joined`` and ``left`` are sets of ids); it may
+    do anything a loop callback may, but not block.
     """
 
     def __init__(self, session: zenoh.Session, replica_id: str, *,
