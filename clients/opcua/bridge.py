@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import math
@@ -43,6 +44,7 @@ log = logging.getLogger("evap.opcua")
 
 HALF_WIDTH_95 = 1.959963984540054  # the normal distribution's 97.5 % quantile
 LATENCY_KEEP = 200_000  # tick-to-written latencies kept for the statistics
+PLANTS_PER_POOL = 8  # plants sharing one HTTP connection pool
 
 
 @dataclass
@@ -181,13 +183,22 @@ class Bridge:
 
     async def run(self, stop: asyncio.Event, drain_s: float = 5.0,
                   report_s: float = 60.0) -> None:
-        limits = httpx.Limits(max_connections=len(self.cfg.plants) + 4,
-                              max_keepalive_connections=len(self.cfg.plants) + 4)
-        async with httpx.AsyncClient(timeout=self.cfg.request_timeout_s, limits=limits) as http:
-            self.runners = [PlantRunner(p, self.links[p.server], self.cfg, http, self.latencies)
-                            for p in self.cfg.plants]
+        # One HTTP connection per plant (its requests are sequential), in pools of a few:
+        # httpcore's pool assigns requests in time quadratic in its connections, which at
+        # 100 connections in one pool cost more than the requests themselves.
+        n_pools = math.ceil(len(self.cfg.plants) / PLANTS_PER_POOL)
+        limits = httpx.Limits(max_connections=PLANTS_PER_POOL + 1,
+                              max_keepalive_connections=PLANTS_PER_POOL + 1)
+        async with contextlib.AsyncExitStack() as stack:
+            pools = [await stack.enter_async_context(httpx.AsyncClient(
+                timeout=self.cfg.request_timeout_s, limits=limits)) for _ in range(n_pools)]
+            self.runners = [PlantRunner(p, self.links[p.server], self.cfg,
+                                        pools[i // PLANTS_PER_POOL], self.latencies)
+                            for i, p in enumerate(self.cfg.plants)]
             tasks = [asyncio.create_task(link.run(), name=f"link {url}")
                      for url, link in self.links.items()]
+            tasks += [asyncio.create_task(link.write_loop(), name=f"writes {url}")
+                      for url, link in self.links.items()]
             for r in self.runners:
                 tasks.append(asyncio.create_task(r.session.run(), name=f"send {r.plant.session}"))
                 tasks.append(asyncio.create_task(r.write_loop(), name=f"write {r.plant.session}"))

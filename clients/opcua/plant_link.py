@@ -34,6 +34,8 @@ from clients.opcua.sampling import DISCONNECTED, NodeHistory, Reading
 
 log = logging.getLogger("evap.opcua.plant")
 
+MAX_JOBS = 500  # plants' writes in one Write request at most
+
 _INTEGER = {ua.VariantType.SByte, ua.VariantType.Byte, ua.VariantType.Int16,
             ua.VariantType.UInt16, ua.VariantType.Int32, ua.VariantType.UInt32,
             ua.VariantType.Int64, ua.VariantType.UInt64}
@@ -44,7 +46,7 @@ class LinkCounters:
     connects: int = 0
     disconnects: int = 0
     notifications: int = 0
-    writes: int = 0  # write requests that succeeded
+    writes: int = 0  # Write requests that succeeded (each with the writes of many plants)
     write_errors: int = 0  # node writes the server refused
 
 
@@ -86,6 +88,8 @@ class ServerLink:
         self.generation = 0
         self.last_error = ""
         self.stamp_writes = True  # False once the server refused a written source timestamp
+        self._jobs: list[tuple[list, float | None, asyncio.Future]] = []
+        self._jobs_wake = asyncio.Event()
         self._lost = asyncio.Event()
 
     # --- readings ---------------------------------------------------------------------------
@@ -207,46 +211,83 @@ class ServerLink:
 
     async def write(self, items: list[tuple[str, object]],
                     source_time: float | None) -> bool | None:
-        """Write ``(node, value)`` pairs in one request, stamped with ``source_time`` (Unix
-        [s]; None: no source timestamp). True: written; False: the server refused a node
-        (counted; that node is not written again); None: not connected, write it later."""
-        client = self.client
-        items = [(n, v) for n, v in items if n not in self.missing]
-        if not items:
-            return True
-        if client is None or not self.connected:
+        """Write ``(node, value)`` pairs stamped with ``source_time`` (Unix [s]; None: no
+        source timestamp), in one Write request with what the other plants write at the same
+        moment (:meth:`write_loop`). True: written; False: the server refused a node (counted;
+        that node is not written again); None: not connected, write it later."""
+        if self.client is None or not self.connected:
             return None
-        ts = None
-        if source_time is not None and self.stamp_writes:
-            ts = datetime.fromtimestamp(source_time, UTC)
-        dvs = []
-        for name, value in items:
-            vt = self.write_types.get(name, ua.VariantType.Double)
-            dvs.append(ua.DataValue(ua.Variant(_convert(value, vt), vt), SourceTimestamp=ts))
+        fut = asyncio.get_running_loop().create_future()
+        self._jobs.append((items, source_time, fut))
+        self._jobs_wake.set()
+        return await fut
+
+    async def write_loop(self) -> None:
+        """Send the queued writes: all of those waiting in one request, while the previous
+        one is on its way (cancel to stop). One job per plant at a time, so a plant's writes
+        reach the server in order."""
+        while True:
+            if not self._jobs:
+                self._jobs_wake.clear()
+                await self._jobs_wake.wait()
+                continue
+            jobs, self._jobs = self._jobs[:MAX_JOBS], self._jobs[MAX_JOBS:]
+            try:
+                results = await self._write_jobs(jobs)
+            except asyncio.CancelledError:
+                for *_, fut in jobs:
+                    fut.cancel()
+                raise
+            except Exception:
+                log.exception("%s: writing failed", self.url)
+                results = [None] * len(jobs)
+            for (*_, fut), r in zip(jobs, results, strict=True):
+                if not fut.done():
+                    fut.set_result(r)
+
+    async def _write_jobs(self, jobs: list) -> list[bool | None]:
+        client = self.client
+        if client is None or not self.connected:
+            return [None] * len(jobs)
+        ids, dvs, owner = [], [], []
+        for j, (items, source_time, _) in enumerate(jobs):
+            ts = None
+            if source_time is not None and self.stamp_writes:
+                ts = datetime.fromtimestamp(source_time, UTC)
+            for name, value in items:
+                if name in self.missing:
+                    continue
+                vt = self.write_types.get(name, ua.VariantType.Double)
+                ids.append(ua.NodeId.from_string(name))
+                dvs.append(ua.DataValue(ua.Variant(_convert(value, vt), vt), SourceTimestamp=ts))
+                owner.append((j, name))
+        out: list[bool | None] = [True] * len(jobs)
+        if not ids:
+            return out
         try:
-            results = await client.uaclient.write_attributes(
-                [ua.NodeId.from_string(n) for n, _ in items], dvs, ua.AttributeIds.Value)
+            results = await client.uaclient.write_attributes(ids, dvs, ua.AttributeIds.Value)
         except Exception as exc:  # the connection broke: the run loop sees it too
             log.debug("%s: write failed: %r", self.url, exc)
             if isinstance(exc, ua.UaStatusCodeError) and self.connected:
-                self.counters.write_errors += len(items)
-                return False  # a refusal of the whole request, not a broken connection
-            return None
-        bad = [(n, r.name) for (n, _), r in zip(items, results, strict=True) if not r.is_good()]
-        if ts is not None and any(why == "BadWriteNotSupported" for _, why in bad):
+                self.counters.write_errors += len(ids)
+                return [False] * len(jobs)  # a refusal of the whole request
+            return [None] * len(jobs)
+        bad = [(j, name, r.name) for (j, name), r in zip(owner, results, strict=True)
+               if not r.is_good()]
+        if self.stamp_writes and any(why == "BadWriteNotSupported" for *_, why in bad):
             log.warning("%s: the server does not take source timestamps on writes: estimates "
                         "are written without them", self.url)
             self.stamp_writes = False
-            return await self.write(items, None)
-        if bad:
-            self.counters.write_errors += len(bad)
-            for name, why in bad:
-                if self.missing.setdefault(name, why) == why:
-                    log.error("%s: writing %s refused (%s): not written from now on; check the "
-                              "node's type and access level", self.url, name, why)
-            return False
+            return await self._write_jobs(jobs)
+        for j, name, why in bad:
+            out[j] = False
+            self.counters.write_errors += 1
+            if name not in self.missing:
+                self.missing[name] = why
+                log.error("%s: writing %s refused (%s): not written from now on; check the "
+                          "node's type and access level", self.url, name, why)
         self.counters.writes += 1
-        return True
+        return out
 
 
 def _convert(value: object, vt: ua.VariantType) -> object:
