@@ -1,7 +1,8 @@
 """``service.app:app``: the FastAPI app; its lifespan owns every resource.
 
-Startup, in order: settings (``EVAP_*`` environment variables), access (the keys file: a
-malformed one stops the start, naming its file and line; SIGHUP re-reads it), metrics,
+Startup, in order: settings (``EVAP_*`` environment variables), access (the keys file and
+the Zenoh users file: a malformed one stops the start, naming its file and line; SIGHUP
+re-reads the keys), metrics,
 backends (EKFs,
 and the meta-filter model if the file loads), the session store and its micro-batchers,
 the Zenoh bridge and the event hub (the store's estimate listeners: each estimate fans out
@@ -33,6 +34,7 @@ from service.routers import dashboard, events, health, sessions
 from service.routers.deps import ReaderDep
 from service.sessions import SessionStore
 from service.settings import Settings, otel_from_env
+from service.zenoh.access import UsersFileError, read_users
 from service.zenoh_bridge import ZenohBridge
 
 log = logging.getLogger("evap.app")
@@ -53,7 +55,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         loop = asyncio.get_running_loop()
         try:
             access = Access.from_settings(s)
-        except KeysFileError as exc:
+            if s.zenoh and s.zenoh_users is not None:
+                read_users(s.zenoh_users)
+        except (KeysFileError, UsersFileError) as exc:
             log.error("cannot start: %s", exc)
             raise SystemExit(f"cannot start: {exc}") from None
         app.state.access = access

@@ -27,6 +27,7 @@ import contextlib
 import functools
 import json
 import logging
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,6 +46,7 @@ from service.errors import (
 from service.filters.base import Estimate
 from service.schemas import Sample, SampleBatch
 from service.settings import Settings
+from service.zenoh.access import acl_config, read_users
 from service.zenoh_publisher import Publications
 
 if TYPE_CHECKING:
@@ -60,13 +62,20 @@ DRAIN_MAX = 1024  # messages handled per event-loop callback
 def build_config(settings: Settings) -> zenoh.Config:
     """The Zenoh config: ``EVAP_ZENOH_CONFIG`` (if any) as the base, then mode, listen and
     connect endpoints and multicast scouting from the settings, always (their defaults keep
-    everything on loopback, multicast off)."""
+    everything on loopback, multicast off); with ``EVAP_ZENOH_USERS``, the users file as the
+    usrpwd dictionary and the access control of :mod:`service.zenoh.access` (it replaces any
+    in the base file). A malformed users file raises :class:`UsersFileError`."""
     conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config \
         else zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
     conf.insert_json5("listen/endpoints", json.dumps(settings.listen_endpoints))
     conf.insert_json5("connect/endpoints", json.dumps(settings.connect_endpoints))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
+    if settings.zenoh_users is not None:
+        users = read_users(settings.zenoh_users)
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file",
+                          json.dumps(str(Path(settings.zenoh_users).resolve())))
+        conf.insert_json5("access_control", json.dumps(acl_config(users)))
     return conf
 
 
@@ -110,8 +119,9 @@ class ZenohBridge:
     async def start(self, store: SessionStore) -> None:
         """Open the Zenoh session and subscribe; on failure log it and stay down (HTTP runs)."""
         self._store, self._loop = store, asyncio.get_running_loop()
+        conf = build_config(self.settings)  # the app checked the users file before
         try:
-            self.session = await asyncio.to_thread(zenoh.open, build_config(self.settings))
+            self.session = await asyncio.to_thread(zenoh.open, conf)
         except Exception as exc:  # e.g. the listen port is taken: say so in /readyz
             self.error = f"cannot open Zenoh session: {exc}"
             log.error("%s", self.error)
@@ -120,9 +130,10 @@ class ZenohBridge:
         self.publications.start()
         self._sub = self.session.declare_subscriber(SAMPLES_KEY, self._on_sample)
         self.error = None
-        log.info("Zenoh %s listening on %s, connecting to %s, multicast %s",
+        log.info("Zenoh %s listening on %s, connecting to %s, multicast %s, users %s",
                  self.settings.zenoh_mode, self.settings.listen_endpoints,
-                 self.settings.connect_endpoints, self.settings.zenoh_multicast)
+                 self.settings.connect_endpoints, self.settings.zenoh_multicast,
+                 self.settings.zenoh_users or "none (no authentication, no access control)")
 
     async def close(self) -> None:
         """Undeclare the subscriber, flush the publisher thread, close the session."""
