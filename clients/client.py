@@ -9,12 +9,18 @@
 Every error response ``{"error": kind, "detail": ...}`` is raised as the subclass of
 :class:`EvapClientError` for its kind (or, failing that, its status), in one function,
 :func:`error_from_response`.
+
+A service with access keys (SPEC 7) wants ``Authorization: Bearer <key>``: pass
+``api_key=`` or set ``EVAP_API_KEY``. A 401 is :class:`AuthenticationError`, a 403
+:class:`PermissionDeniedError`; both say what to do. With keys, a session's id is
+``<tenant>.<name>``: use the ``session_id`` that ``create`` answers.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -79,6 +85,23 @@ class ServerError(EvapClientError):
     pass
 
 
+class AuthenticationError(EvapClientError):
+    """401: no key, or one the service does not know (revoked, mistyped)."""
+
+    def __init__(self, detail: str, status: int | None = None, kind: str | None = None):
+        super().__init__(f"{detail} -- pass the key as EvapClient(..., api_key=KEY) or set "
+                         "EVAP_API_KEY; an operator makes one with python -m service.keys add",
+                         status, kind)
+
+
+class PermissionDeniedError(EvapClientError):
+    """403: a valid key whose role does not allow this (a reader that writes)."""
+
+    def __init__(self, detail: str, status: int | None = None, kind: str | None = None):
+        super().__init__(f"{detail} -- ask the operator for a key with the role this needs "
+                         "(writer to create, post and delete)", status, kind)
+
+
 _BY_KIND: dict[str, type[EvapClientError]] = {
     "invalid_input": InvalidInputError, "malformed_json": InvalidInputError,
     "invalid_params": InvalidParamsError, "unknown_backend": UnknownBackendError,
@@ -86,10 +109,12 @@ _BY_KIND: dict[str, type[EvapClientError]] = {
     "unknown_session": UnknownSessionError, "session_exists": SessionExistsError,
     "model_not_loaded": ModelNotLoadedError, "too_many_sessions": TooManySessionsError,
     "backlog_full": BackloggedError, "shutting_down": ServiceUnavailableError,
-    "internal": ServerError,
+    "internal": ServerError, "unauthorized": AuthenticationError,
+    "forbidden": PermissionDeniedError,
 }
 _BY_STATUS: dict[int, type[EvapClientError]] = {
-    400: InvalidInputError, 404: UnknownSessionError, 409: SessionExistsError,
+    400: InvalidInputError, 401: AuthenticationError, 403: PermissionDeniedError,
+    404: UnknownSessionError, 409: SessionExistsError,
     413: BatchTooLargeError, 422: InvalidInputError, 429: BackloggedError,
     503: ServiceUnavailableError,
 }
@@ -116,11 +141,16 @@ def _finite_list(v: Sequence[float] | Any, n: int, what: str) -> list[float]:
 
 
 class EvapClient:
-    """Synchronous client of one service (``base_url``); a context manager."""
+    """Synchronous client of one service (``base_url``); a context manager. ``api_key``
+    (default ``$EVAP_API_KEY``) is sent as ``Authorization: Bearer``."""
 
     def __init__(self, base_url: str = DEFAULT_URL, timeout: float = 30.0,
-                 client: httpx.Client | None = None):
-        self._http = client or httpx.Client(base_url=base_url, timeout=timeout)
+                 client: httpx.Client | None = None, api_key: str | None = None):
+        api_key = api_key if api_key is not None else os.environ.get("EVAP_API_KEY") or None
+        headers = {"Authorization": f"Bearer {api_key.strip()}"} if api_key else {}
+        self._http = client or httpx.Client(base_url=base_url, timeout=timeout, headers=headers)
+        if client is not None and headers:
+            self._http.headers.update(headers)
 
     def __enter__(self) -> EvapClient:
         return self

@@ -15,6 +15,10 @@ summary); ``--open`` opens it in a browser and keeps the session after the repla
 so the page still shows it:
 
     python -m clients.replay --test-set test.npz --rate 10 --open
+
+A service with access keys takes the key from ``EVAP_API_KEY`` (never the command line);
+the session's id is then ``<tenant>.replay-...``. Over Zenoh to a service that is the router
+with users: ``--zenoh-mode client`` and ``EVAP_ZENOH_USER`` / ``EVAP_ZENOH_PASSWORD``.
 """
 
 from __future__ import annotations
@@ -92,23 +96,25 @@ def via_http(c: EvapClient, sid: str, data: dict, rate: float, every: int,
 
 
 def via_zenoh(c: EvapClient, connect: list[str], sid: str, data: dict, rate: float,
-              every: int, rmse: RunningRMSE, timeout: float) -> None:
+              every: int, rmse: RunningRMSE, timeout: float, mode: str = "peer",
+              config_file: str | None = None) -> None:
     import zenoh
 
     from clients.subscribe import peer_config
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     T = len(data["u"])
-    probe = f"{sid}-probe"
-    with zenoh.open(peer_config(connect)) as session:
-        # One subscriber for evap/<sid>/x_hat, evap/<sid>/error and the probe session's.
-        sub = session.declare_subscriber(
-            f"evap/{sid}$*/*", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
+    with zenoh.open(peer_config(connect, mode=mode, config_file=config_file)) as session:
+        # Subscribers for evap/<sid>/x_hat, evap/<sid>/error and the probe session's (one
+        # per topic: a service's access control grants x_hat and error, not evap/<sid>/*).
+        subs = [session.declare_subscriber(
+            f"evap/{sid}$*/{topic}", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
+            for topic in ("x_hat", "error")]
         pub = session.declare_publisher(f"evap/{sid}/samples")
         deadline = time.monotonic() + timeout
         # The service drops what it publishes before it knows our subscriber: feed a probe
         # session over HTTP until one of its estimates reaches us, then stream for real.
-        c.create("ekf", session_id=probe)
+        probe = c.create("ekf", session_id=f"{sid}-probe")["session_id"]
         seen = False
         while not seen:
             if time.monotonic() > deadline:
@@ -152,7 +158,8 @@ def via_zenoh(c: EvapClient, connect: list[str], sid: str, data: dict, rate: flo
         deadline = time.monotonic() + timeout
         while received < T and time.monotonic() < deadline:
             drain(0.1)
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         pub.undeclare()
         if received < T:
             raise SystemExit(f"only {received} of {T} estimates came back within {timeout} s")
@@ -178,6 +185,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="give the EKF backends the instance's true parameters")
     ap.add_argument("--every", type=int, default=50, help="print every N samples")
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait on Zenoh")
+    ap.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                    help="client: to a service that is the Zenoh router (default: %(default)s)")
+    ap.add_argument("--zenoh-config", default=None, help="a Zenoh JSON5 file as the base config")
     ap.add_argument("--open", action="store_true",
                     help="open the session's dashboard page in a browser (implies --keep)")
     ap.add_argument("--keep", action="store_true",
@@ -191,6 +201,7 @@ def main(argv: list[str] | None = None) -> dict:
     with EvapClient(a.url) as c:
         # The session is created over HTTP in both cases, so its backend is what was asked for.
         info = c.create(a.backend, params, sid)
+        sid = info["session_id"]  # with keys: <tenant>.<sid>
         page = dashboard_url(a.url, sid)
         print(f"dashboard: {page}", file=sys.stderr, flush=True)
         if a.open:
@@ -200,7 +211,7 @@ def main(argv: list[str] | None = None) -> dict:
             via_http(c, sid, data, a.rate, a.every, rmse)
         else:
             via_zenoh(c, [e.strip() for e in a.connect.split(",") if e.strip()], sid, data,
-                      a.rate, a.every, rmse, a.timeout)
+                      a.rate, a.every, rmse, a.timeout, a.zenoh_mode, a.zenoh_config)
         elapsed = time.perf_counter() - t0
         if not (a.keep or a.open):
             c.delete(sid)

@@ -5,31 +5,49 @@
 
 Connects as a Zenoh peer to ``--connect`` (default ``tcp/127.0.0.1:7447``, the service's
 default listen endpoint), listens nowhere, multicast scouting off.
+
+To a service that is a Zenoh router with users (``EVAP_ZENOH_MODE=router``,
+``EVAP_ZENOH_USERS``): ``--mode client``, the credentials in ``EVAP_ZENOH_USER`` and
+``EVAP_ZENOH_PASSWORD`` (never on the command line), and a key expression of the user's
+own sessions, e.g. ``--key 'evap/acme.$*/x_hat'`` (access control refuses ``evap/*/x_hat``);
+``--zenoh-config FILE`` for the rest (a TLS endpoint's ``root_ca_certificate``). This client
+speaks Zenoh only: the REST key (``EVAP_API_KEY``) plays no part here.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import sys
 
 import zenoh
 
 
-def peer_config(connect: list[str], multicast: bool = False) -> zenoh.Config:
-    """A peer that connects to ``connect`` only: no listening socket, no multicast."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+def peer_config(connect: list[str], multicast: bool = False, mode: str = "peer",
+                user: str | None = None, password: str | None = None,
+                config_file: str | None = None) -> zenoh.Config:
+    """A peer (or client) that connects to ``connect`` only: no listening socket, no
+    multicast; with ``user`` and ``password`` (default ``$EVAP_ZENOH_USER`` and
+    ``$EVAP_ZENOH_PASSWORD``) it authenticates (Zenoh usrpwd); ``config_file`` is the base."""
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", "[]")
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    user = user if user is not None else os.environ.get("EVAP_ZENOH_USER")
+    password = password if password is not None else os.environ.get("EVAP_ZENOH_PASSWORD")
+    if user:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password or ""))
     return conf
 
 
-def main(connect: list[str], keys: list[str], count: int | None) -> None:
+def main(connect: list[str], keys: list[str], count: int | None, mode: str = "peer",
+         config_file: str | None = None) -> None:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    with zenoh.open(peer_config(connect)) as session:
+    with zenoh.open(peer_config(connect, mode=mode, config_file=config_file)) as session:
         # The callback only queues (never blocks, never calls Zenoh); the main thread prints.
         subs = [session.declare_subscriber(
             k, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))) for k in keys]
@@ -59,6 +77,10 @@ if __name__ == "__main__":
     ap.add_argument("--key", default="evap/*/x_hat", help="key expression (default: %(default)s)")
     ap.add_argument("--errors", action="store_true", help="also print evap/*/error messages")
     ap.add_argument("--count", type=int, default=None, help="exit after this many messages")
+    ap.add_argument("--mode", choices=("peer", "client"), default="peer",
+                    help="client: to a service that is the Zenoh router (default: %(default)s)")
+    ap.add_argument("--zenoh-config", default=None, help="a Zenoh JSON5 file as the base config")
     a = ap.parse_args()
+    errors = a.key.rsplit("/", 1)[0] + "/error" if a.key.endswith("/x_hat") else "evap/*/error"
     main([e.strip() for e in a.connect.split(",") if e.strip()],
-         [a.key] + (["evap/*/error"] if a.errors else []), a.count)
+         [a.key] + ([errors] if a.errors else []), a.count, a.mode, a.zenoh_config)
