@@ -25,8 +25,9 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
+from service.access import authenticate
 from service.access.cookie import COOKIE_NAME
-from service.errors import InvalidInputError
+from service.errors import InvalidInputError, UnauthorizedError
 from service.http_errors import error_responses
 from service.routers.deps import READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
 from service.schemas import SessionId, SessionPage, SessionView
@@ -79,6 +80,20 @@ async def login(request: Request, who: KeyReaderDep) -> JSONResponse:
 
 def _bearer_key(request: Request) -> str:
     return request.headers["authorization"].split(None, 1)[1].strip()
+
+
+@router.get("/dashboard/api/me", include_in_schema=False)
+async def me(request: Request) -> JSONResponse:
+    """Whether this browser is logged in (open: the page asks it before it asks for a key;
+    it says nothing about any session)."""
+    access = request.app.state.access
+    try:
+        who = authenticate(request.scope, access)
+    except UnauthorizedError:
+        return JSONResponse({"logged_in": False, "keys": access.keys is not None})
+    return JSONResponse({"logged_in": True, "keys": access.keys is not None,
+                         "tenant": who.tenant, "role": who.role.name, "sees_all": who.sees_all,
+                         "via": who.via})
 
 
 @router.post("/dashboard/logout", status_code=204, include_in_schema=False)

@@ -27,10 +27,10 @@ from service.settings import Settings
 
 # Answered without a key: the probes, and the pages and files of the dashboard (static: they
 # hold no data, and the page must load to ask for a key) and its logout (it only clears the
-# cookie).
+# cookie) and "am I logged in" (it runs authenticate and says only yes or no).
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/dashboard",
                         "/dashboard/sessions/{session_id:path}", "/dashboard/static",
-                        "/dashboard/logout"})
+                        "/dashboard/logout", "/dashboard/api/me"})
 
 _bearer = HTTPBearer(auto_error=False, scheme_name="bearer", bearerFormat="evap key",
                      description="an access key: python -m service.keys add TENANT --role ROLE")

@@ -2,6 +2,10 @@
 // The dashboard: /dashboard lists the sessions (paged, filtered, refreshed every second);
 // /dashboard/sessions/<id> plots one session from its ring buffer (/dashboard/api/view) and
 // then from its server-sent events (/sessions/<id>/events?with_sample=1).
+// A service with access keys: /dashboard/api/me says whether this browser is logged in; if
+// not, the page asks for a key once and exchanges it (POST /dashboard/login) for an HttpOnly,
+// read-only cookie that every later request (and the event stream) carries. The key is
+// never stored by the page.
 
 const ID_PATTERN = /^[A-Za-z0-9_.\-]{1,64}$/; // the service's session ids (Zenoh key chunks)
 const PAGE_SIZE = 50;
@@ -15,10 +19,52 @@ function setStatus(text, bad = false) {
   el.classList.toggle("bad", bad);
 }
 
+class LoginNeeded extends Error {}
+
 async function getJSON(url) {
   const r = await fetch(url, { cache: "no-store" });
+  if (r.status === 401) { showLogin("Your login has ended: log in again."); throw new LoginNeeded(); }
   if (!r.ok) throw new Error(`${url}: HTTP ${r.status}`);
   return r.json();
+}
+
+// --- logging in -----------------------------------------------------------------------------
+function showLogin(why) {
+  for (const id of ["list-view", "session-view"]) $(id).hidden = true;
+  $("login-view").hidden = false;
+  document.body.dataset.view = "login";
+  setStatus("not logged in", true);
+  if (why) { $("login-error").textContent = why; $("login-error").hidden = false; }
+  $("key").focus();
+}
+
+function setupLogin() {
+  $("login").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const key = $("key").value.trim();
+    $("key").value = ""; // not kept: the cookie is what logs this browser in
+    const r = await fetch("/dashboard/login", { method: "POST", cache: "no-store",
+                                                headers: { Authorization: `Bearer ${key}` } });
+    if (r.ok) { location.reload(); return; }
+    $("login-error").textContent = r.status === 401
+      ? "The service does not know this key (mistyped, or revoked)." : `Login failed: HTTP ${r.status}.`;
+    $("login-error").hidden = false;
+  });
+  $("logout").addEventListener("click", async () => {
+    await fetch("/dashboard/logout", { method: "POST" });
+    location.reload();
+  });
+}
+
+async function whoAmI() { // null when the page must ask for a key first
+  const me = await (await fetch("/dashboard/api/me", { cache: "no-store" })).json();
+  if (!me.logged_in) return null;
+  if (me.keys) {
+    $("who").textContent = me.sees_all ? `${me.tenant} (all tenants)` : me.tenant;
+    $("who").hidden = false;
+    $("logout").hidden = me.via !== "cookie";
+  }
+  return me;
 }
 
 function interval(est, i) {
@@ -53,6 +99,7 @@ function listView() {
       render(page);
       setStatus(`live · ${new Date().toLocaleTimeString()}`);
     } catch (err) {
+      if (err instanceof LoginNeeded) return clearInterval(timer);
       if (mine === seq) setStatus("service unreachable", true);
     }
   }
@@ -92,7 +139,7 @@ function listView() {
   $("prev").addEventListener("click", () => { offset = Math.max(0, offset - PAGE_SIZE); refresh(); });
   $("next").addEventListener("click", () => { offset += PAGE_SIZE; refresh(); });
   refresh();
-  setInterval(refresh, 1000);
+  const timer = setInterval(refresh, 1000);
 }
 
 // --- one session ----------------------------------------------------------------------------
@@ -238,7 +285,7 @@ function sessionView(id) {
       facts();
       schedule();
     } catch (err) {
-      setStatus("service unreachable", true);
+      if (!(err instanceof LoginNeeded)) setStatus("service unreachable", true);
     } finally {
       source.removeEventListener("message", onEarly);
     }
@@ -278,6 +325,7 @@ function sessionView(id) {
         facts();
       }
     } catch (err) {
+      if (err instanceof LoginNeeded) { ended = true; if (source) source.close(); return; }
       setStatus("service unreachable", true);
     }
   }
@@ -294,7 +342,7 @@ function sessionView(id) {
       connect();
       setInterval(poll, 2000);
     } catch (err) {
-      fail("The service does not answer.");
+      if (!(err instanceof LoginNeeded)) fail("The service does not answer.");
     }
   })();
   window.addEventListener("resize", schedule);
@@ -306,5 +354,9 @@ function sessionIdOfURL() {
   try { return decodeURIComponent(m[1]); } catch (err) { return m[1]; } // a stray '%'
 }
 
-const urlSession = sessionIdOfURL();
-if (urlSession !== null) sessionView(urlSession); else listView();
+setupLogin();
+whoAmI().then((me) => {
+  if (me === null) return showLogin();
+  const urlSession = sessionIdOfURL();
+  if (urlSession !== null) sessionView(urlSession); else listView();
+}, () => setStatus("service unreachable", true));
