@@ -299,3 +299,83 @@ def test_replay_open_shows_its_session_on_the_dashboard(server, http, tmp_path):
                                                    "history": 0}).json()
     assert view["found"] and view["session"]["k"] == 39  # kept after the replay
     http.delete(f"/sessions/{summary['session_id']}")
+
+
+# --- with access keys: the page logs in once, with a key -----------------------------------
+@pytest.fixture(scope="module")
+def keyed(serve, tmp_path_factory):
+    from service.access.keyfile import Role, add_key
+
+    path = tmp_path_factory.mktemp("keys") / "keys.txt"
+    keys = {"acme": add_key(path, "acme", Role.writer), "bob": add_key(path, "bob", Role.writer)}
+    return serve(EVAP_ZENOH="off", EVAP_API_KEYS=str(path)), keys
+
+
+@pytest.fixture()
+def keyed_context(browser, keyed):
+    """A fresh browser context; console errors are failures, except the 401s this test
+    provokes on purpose (a wrong key, a POST that the cookie must not authorise)."""
+    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    problems: list[str] = []
+
+    def watch(p) -> None:
+        p.set_default_timeout(30_000)
+        p.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+             if m.type in ("error", "warning") and "status of 401" not in m.text else None)
+        p.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+
+    context.on("page", watch)
+    yield context
+    context.close()
+    assert problems == []
+
+
+def test_the_page_asks_for_a_key_once_and_reads_with_its_cookie(keyed_context, keyed):
+    server, keys = keyed
+    data = experiments(1, 40, seed=44)
+    clients = {t: httpx.Client(base_url=server.url, timeout=30.0,
+                               headers={"Authorization": f"Bearer {keys[t]}"}) for t in keys}
+    sid = clients["acme"].post("/sessions", json={"backend": "ekf", "session_id": "web-key"}
+                               ).json()["session_id"]
+    other = clients["bob"].post("/sessions", json={"backend": "ekf", "session_id": "web-bob"}
+                                ).json()["session_id"]
+    clients["acme"].post(f"/sessions/{sid}/samples", json=samples(data, range(10)))
+    page = keyed_context.new_page()
+    page.goto(f"{server.url}/dashboard")
+    page.wait_for_selector("#login-view:visible")
+    page.fill("#key", keys["acme"] + "x")  # a wrong key is refused, and the page says so
+    page.click("#login-button")
+    page.wait_for_selector("#login-error:visible")
+    assert "does not know this key" in page.inner_text("#login-error")
+    page.fill("#key", keys["acme"])
+    page.click("#login-button")
+    page.locator(f'tr[data-session="{sid}"]').wait_for()  # logged in: the list, acme's only
+    assert page.locator("#sessions tbody tr").count() == 1
+    assert page.inner_text("#count") == "1 session"
+    (cookie,) = keyed_context.cookies()
+    assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+    assert keys["acme"] not in cookie["value"]
+    assert page.evaluate("document.cookie") == ""  # page scripts never see it
+    # the cookie reads, never writes: a POST from the page itself is refused
+    status = page.evaluate("""() => fetch('/sessions', {method: 'POST', body: '{}',
+        headers: {'content-type': 'application/json'}}).then(r => r.status)""")
+    assert status == 401
+    assert clients["acme"].get("/sessions").json()["sessions"] == [sid]
+    # asked once: another page of the same browser goes straight to the session, live
+    view = keyed_context.new_page()
+    view.goto(f"{server.url}/dashboard/sessions/{sid}")
+    wait_points(view, 10, 9)
+    clients["acme"].post(f"/sessions/{sid}/samples", json=samples(data, range(10, 25)))
+    wait_points(view, 25, 24)  # the event stream, with the cookie
+    assert view.is_hidden("#login-view")
+    # another tenant's session is, to this login, a session that does not exist
+    view.goto(f"{server.url}/dashboard/sessions/{other}")
+    view.wait_for_selector("#message:visible")
+    assert view.inner_text("#message") == \
+        f'No session "{other}": it does not exist, or it was deleted or evicted.'
+    view.click("#logout")  # logging out: the page asks for a key again
+    view.wait_for_selector("#login-view:visible")
+    assert keyed_context.cookies() == []
+    for t, s in (("acme", sid), ("bob", other)):
+        clients[t].delete(f"/sessions/{s}")
+        clients[t].close()
