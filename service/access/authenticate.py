@@ -18,6 +18,7 @@ repeated header is a 401 like an unknown key, never a 500, and no detail echoes 
 
 from __future__ import annotations
 
+import functools
 import ipaddress
 import logging
 import re
@@ -48,7 +49,10 @@ class Access:
     def __init__(self, keys_path: Path | None = None, allow_anonymous: bool = False,
                  metrics_public: bool = False):
         self.path = Path(keys_path) if keys_path is not None else None
-        self.keys: KeySet | None = KeySet.load(self.path) if self.path is not None else None
+        self.keys: KeySet | None = None
+        self._principals: dict[KeyEntry, Principal] = {}
+        if self.path is not None:
+            self._use(KeySet.load(self.path))
         self.allow_anonymous = allow_anonymous
         self.metrics_public = metrics_public
         self.cookies = CookieSigner()
@@ -68,9 +72,19 @@ class Access:
         except KeysFileError as exc:
             log.error("keys file not reloaded, the previous keys stay: %s", exc)
             return False
-        self.keys = keys
+        self._use(keys)
         log.warning("keys file %s reloaded: %d keys", self.path, len(keys))
         return True
+
+    def _use(self, keys: KeySet) -> None:
+        # one Principal per key, made once: a request looks its principal up
+        self._principals = {e: Principal(e.tenant, e.role, e.role is Role.admin, "key")
+                            for e in keys.entries}
+        self.keys = keys
+
+    def principal(self, entry: KeyEntry) -> Principal:
+        return self._principals.get(entry) or Principal(entry.tenant, entry.role,
+                                                        entry.role is Role.admin, "key")
 
     def cookie_for(self, entry: KeyEntry) -> str:
         return self.cookies.sign(entry.key_id)
@@ -79,8 +93,13 @@ class Access:
 def _is_loopback(client) -> bool:
     if not client:
         return False  # no peer address (a unix socket, a test transport): not loopback
+    return _loopback_host(client[0])
+
+
+@functools.lru_cache(maxsize=4096)  # parsing an address costs more than the rest of a check
+def _loopback_host(host: str) -> bool:
     try:
-        ip = ipaddress.ip_address(client[0])
+        ip = ipaddress.ip_address(host)
     except ValueError:
         return False
     mapped = getattr(ip, "ipv4_mapped", None)
@@ -137,8 +156,7 @@ def authenticate(scope, access: Access) -> Principal:
                     raise UnauthorizedError("the dashboard's login has expired or its key was "
                                             "revoked: log in again with a key")
                 return Principal(entry.tenant, Role.reader, entry.role is Role.admin, "cookie")
-    entry = key_entry(scope, access)
-    return Principal(entry.tenant, entry.role, entry.role is Role.admin, "key")
+    return access.principal(key_entry(scope, access))
 
 
 def require(p: Principal, role: Role) -> Principal:
