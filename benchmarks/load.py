@@ -17,6 +17,15 @@ loopback, multicast off), then:
   ``--zenoh-window`` samples in flight, one run) and *burst* (no window: every sample
   published as fast as the peer can, ``--burst-runs`` runs, each with fresh sessions).
 
+The cost of access keys (SPEC 7): ``--keys on`` runs the HTTP legs against a service with a
+keys file (every request carries ``Authorization: Bearer``); ``--keys both`` starts both
+services (the same settings, Zenoh on in both, but the keys file) and alternates their wrk legs,
+``--keys-rounds`` rounds each, and reports each leg, the medians and
+``keys_on_over_off`` (keys-on samples/s over keys-off). The Zenoh legs run on the service
+without keys (HTTP keys play no part there).
+
+    python -m benchmarks.load --backends ekf --keys both --seconds 10 --no-zenoh
+
 The meta-filter needs a model: ``--model`` (default the shipped ``models/meta_filter.pt``);
 if it is missing, an untrained model of ``--preset`` (the shipped architecture) is exported
 to a temp file: timings depend on the architecture, not on the weights. Timings on a shared
@@ -56,7 +65,7 @@ request = function()
   i = i + 1
   local n = (i %% #ids) + 1
   return wrk.format("POST", "/sessions/" .. ids[n] .. "/samples",
-                    {["Content-Type"] = "application/json"}, bodies[(i %% #bodies) + 1])
+                    %(headers)s, bodies[(i %% #bodies) + 1])
 end
 """
 
@@ -83,6 +92,11 @@ def _ms(text: str) -> float:
     return float(m.group(1)) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[m.group(2)]
 
 
+def _lua_headers(key: str | None) -> str:
+    auth = f', ["Authorization"] = "Bearer {key}"' if key else ""
+    return '{["Content-Type"] = "application/json"' + auth + "}"
+
+
 def _applied(http: httpx.Client, backend: str, transport: str) -> float:
     key = f'evap_samples_total{{backend="{backend}",transport="{transport}"}} '
     for line in http.get("/metrics").text.splitlines():
@@ -91,15 +105,18 @@ def _applied(http: httpx.Client, backend: str, transport: str) -> float:
     return 0.0
 
 
-def bench_http(url: str, backend: str, seconds: float, threads: int) -> dict:
-    with httpx.Client(base_url=url, timeout=30.0) as http:
+def bench_http(url: str, backend: str, seconds: float, threads: int,
+               key: str | None = None) -> dict:
+    headers = {"Authorization": f"Bearer {key}"} if key else {}
+    with httpx.Client(base_url=url, timeout=30.0, headers=headers) as http:
         ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
                for _ in range(N_SESSIONS)]
         before = _applied(http, backend, "http")
         bodies = sample_bodies(256, seed=1)
         with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
             f.write(LUA % {"ids": ", ".join(f'"{i}"' for i in ids),
-                           "bodies": ", ".join("'" + json.dumps(b) + "'" for b in bodies)})
+                           "bodies": ", ".join("'" + json.dumps(b) + "'" for b in bodies),
+                           "headers": _lua_headers(key)})
         cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
                "-s", f.name, url]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -126,7 +143,8 @@ def bench_baseline(seconds: float, threads: int, log_dir: Path) -> dict:
     try:
         body = json.dumps(sample_bodies(1, 0)[0])
         with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
-            f.write(LUA % {"ids": '"a"', "bodies": "'" + body + "'"})
+            f.write(LUA % {"ids": '"a"', "bodies": "'" + body + "'",
+                           "headers": _lua_headers(None)})
         cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
                "-s", f.name, server.url]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -256,6 +274,22 @@ def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window:
                       "each_run": bursts}}
 
 
+def bench_keys(url_off: str, url_on: str, key: str, backend: str, a, label: str) -> dict:
+    """wrk legs alternated between the service without keys and the one with them."""
+    legs: dict[str, list[dict]] = {"off": [], "on": []}
+    for r in range(a.keys_rounds):
+        for mode, url in (("off", url_off), ("on", url_on)):
+            print(f"{label}: HTTP with wrk for {a.seconds:g} s, keys {mode} "
+                  f"({r + 1}/{a.keys_rounds}) ...", file=sys.stderr)
+            legs[mode].append(bench_http(url, backend, a.seconds, a.wrk_threads,
+                                         key if mode == "on" else None))
+    med = {mode: float(np.median([leg["samples_per_s"] for leg in runs]))
+           for mode, runs in legs.items()}
+    return {"samples_per_s_median_keys_off": med["off"], "samples_per_s_median_keys_on": med["on"],
+            "keys_on_over_off": med["on"] / med["off"] if med["off"] else None,
+            "rounds": a.keys_rounds, "legs": legs}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.load", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -269,6 +303,11 @@ def main(argv: list[str] | None = None) -> dict:
                     help="samples in flight at most (the windowed run)")
     ap.add_argument("--burst-runs", type=int, default=10, help="Zenoh bursts (no window)")
     ap.add_argument("--no-http", action="store_true", help="skip the HTTP legs (wrk)")
+    ap.add_argument("--no-zenoh", action="store_true", help="skip the Zenoh legs")
+    ap.add_argument("--keys", choices=("off", "on", "both"), default="off",
+                    help="HTTP legs without access keys, with them, or both alternated")
+    ap.add_argument("--keys-rounds", type=int, default=2,
+                    help="--keys both: wrk legs of each, alternated (default: %(default)s)")
     ap.add_argument("--microbatch-ms", default="2")
     ap.add_argument("--threads", default="1", help="EVAP_THREADS (torch) of the service")
     ap.add_argument("--kv-cache", default="float32",
@@ -289,7 +328,8 @@ def main(argv: list[str] | None = None) -> dict:
                        "python": platform.python_version(),
                        "loadavg_before": os.getloadavg()},
            "model": {"path": str(model), "note": model_note},
-           "settings": {"EVAP_MICROBATCH_MS": a.microbatch_ms, "EVAP_THREADS": a.threads},
+           "settings": {"EVAP_MICROBATCH_MS": a.microbatch_ms, "EVAP_THREADS": a.threads,
+                        "keys": a.keys},
            "backends": {}}
     if not a.no_http:
         print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...",
@@ -298,23 +338,39 @@ def main(argv: list[str] | None = None) -> dict:
     kv_caches = [kv.strip() for kv in a.kv_cache.split(",") if kv.strip()]
     runs = [(backend, kv) for backend in backends
             for kv in (kv_caches if backend == "meta_filter" else ["float32"])]
+    key = None
+    if a.keys != "off":
+        from service.access.keyfile import Role, add_key
+
+        key = add_key(tmp / "keys.txt", "bench", Role.writer)
     for backend, kv_cache in runs:
         label = backend if kv_cache == "float32" else f"{backend}@{kv_cache}"
-        server = start_service(tmp, EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
-                               EVAP_ZENOH="on", EVAP_MICROBATCH_MS=a.microbatch_ms,
-                               EVAP_THREADS=a.threads, EVAP_MAX_SESSIONS="512",
-                               EVAP_KV_CACHE=kv_cache)
+        env = dict(EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
+                   EVAP_MICROBATCH_MS=a.microbatch_ms, EVAP_THREADS=a.threads,
+                   EVAP_MAX_SESSIONS="512", EVAP_KV_CACHE=kv_cache)
+        server = start_service(tmp, EVAP_ZENOH="on", **env)
+        # the same settings, Zenoh included (it publishes every estimate), but the keys file
+        keyed = start_service(tmp, EVAP_ZENOH="on", EVAP_API_KEYS=str(tmp / "keys.txt"),
+                              **env) if key else None
         res = {}
         try:
-            if not a.no_http:
-                print(f"{label}: HTTP with wrk for {a.seconds:g} s ...", file=sys.stderr)
-                res["http"] = bench_http(server.url, backend, a.seconds, a.wrk_threads)
-            print(f"{label}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed and "
-                  f"{a.burst_runs} bursts ...", file=sys.stderr)
-            res["zenoh"] = bench_zenoh(server.url, server.zenoh_endpoint, backend,
-                                       a.zenoh_samples, a.zenoh_window, a.burst_runs)
+            if not a.no_http and a.keys == "both":
+                res["http_keys"] = bench_keys(server.url, keyed.url, key, backend, a, label)
+            elif not a.no_http:
+                print(f"{label}: HTTP with wrk for {a.seconds:g} s (keys {a.keys}) ...",
+                      file=sys.stderr)
+                url = keyed.url if key else server.url
+                res["http"] = {**bench_http(url, backend, a.seconds, a.wrk_threads, key),
+                               "keys": a.keys}
+            if not a.no_zenoh:
+                print(f"{label}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed "
+                      f"and {a.burst_runs} bursts ...", file=sys.stderr)
+                res["zenoh"] = bench_zenoh(server.url, server.zenoh_endpoint, backend,
+                                           a.zenoh_samples, a.zenoh_window, a.burst_runs)
         finally:
             server.stop()
+            if keyed is not None:
+                keyed.stop()
         out["backends"][label] = res
     out["machine"]["loadavg_after"] = os.getloadavg()
     text = json.dumps(out, indent=2)
