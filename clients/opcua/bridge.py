@@ -38,7 +38,7 @@ import numpy as np
 from clients.opcua import sampling
 from clients.opcua.mapfile import BridgeConfig, MapError, PlantMap, load
 from clients.opcua.plant_link import ServerLink
-from clients.opcua.service_link import Answer, Pending, PlantSession
+from clients.opcua.service_link import Answer, Pending, PlantSession, ServiceHealth
 
 log = logging.getLogger("evap.opcua")
 
@@ -61,10 +61,10 @@ class PlantRunner:
     """One plant: its ticks, its session, the writes of its estimates (in order)."""
 
     def __init__(self, plant: PlantMap, link: ServerLink, cfg: BridgeConfig,
-                 http: httpx.AsyncClient, latencies: deque):
+                 http: httpx.AsyncClient, latencies: deque, health: ServiceHealth):
         self.plant, self.link, self.cfg = plant, link, cfg
         self.counters = PlantCounters()
-        self.session = PlantSession(plant, cfg, http, self.on_answers)
+        self.session = PlantSession(plant, cfg, http, self.on_answers, health)
         self.latencies = latencies
         self.last_gap: sampling.Gap | None = None
         self._writes: deque[tuple[list, float | None, float | None]] = deque()
@@ -192,8 +192,9 @@ class Bridge:
         async with contextlib.AsyncExitStack() as stack:
             pools = [await stack.enter_async_context(httpx.AsyncClient(
                 timeout=self.cfg.request_timeout_s, limits=limits)) for _ in range(n_pools)]
+            health = ServiceHealth()
             self.runners = [PlantRunner(p, self.links[p.server], self.cfg,
-                                        pools[i // PLANTS_PER_POOL], self.latencies)
+                                        pools[i // PLANTS_PER_POOL], self.latencies, health)
                             for i, p in enumerate(self.cfg.plants)]
             tasks = [asyncio.create_task(link.run(), name=f"link {url}")
                      for url, link in self.links.items()]

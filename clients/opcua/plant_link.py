@@ -35,6 +35,10 @@ from clients.opcua.sampling import DISCONNECTED, NodeHistory, Reading
 log = logging.getLogger("evap.opcua.plant")
 
 MAX_JOBS = 500  # plants' writes in one Write request at most
+# The client probes the server this often, and gives up on it when a probe takes this long. A
+# server that stops closes its connections (noticed at once); the probe is for a network that
+# breaks silently. 1 s (asyncua's default) took a busy server for a dead one.
+WATCHDOG_S = 5.0
 
 _INTEGER = {ua.VariantType.SByte, ua.VariantType.Byte, ua.VariantType.Int16,
             ua.VariantType.UInt16, ua.VariantType.Int32, ua.VariantType.UInt32,
@@ -121,7 +125,7 @@ class ServerLink:
             self.generation += 1
             self._lost.clear()
             client = Client(self.url, timeout=self.cfg.request_timeout_s,
-                            watchdog_intervall=min(1.0, max(0.2, self.cfg.period_s)))
+                            watchdog_intervall=WATCHDOG_S)
             slow = False
             try:
                 await security.apply(client, self.url, self.cfg.security, self.cfg.path)

@@ -60,6 +60,25 @@ class SessionCounters:
     failures: int = 0  # requests that failed (service unreachable, 5xx, 503, ...)
 
 
+class ServiceHealth:
+    """What was last said about the service, shared by every plant's session: a service that
+    goes away is reported once, not once per plant; an error of one plant's session (its own
+    message) is still reported for that plant."""
+
+    def __init__(self) -> None:
+        self.last = ""
+
+    def failed(self, sid: str, why: str, buffered: int) -> None:
+        if why != self.last:
+            log.warning("plant %s: %s (retrying, %d tick(s) buffered)", sid, why, buffered)
+            self.last = why
+
+    def recovered(self) -> None:
+        if self.last:
+            log.info("service reachable again")
+            self.last = ""
+
+
 class _UnreachableError(Exception):
     """The service did not take the request (it may be down); try again later."""
 
@@ -74,6 +93,7 @@ class PlantSession:
     cfg: BridgeConfig
     http: httpx.AsyncClient
     on_answers: Callable[[list[Answer]], Awaitable[None]]
+    health: ServiceHealth = field(default_factory=ServiceHealth)
     counters: SessionCounters = field(default_factory=SessionCounters)
     outbox: deque[Pending] = field(default_factory=deque)
     acked_k: int | None = None  # the session's k as last known; None: not opened yet
@@ -296,15 +316,14 @@ class PlantSession:
 
     def _ok(self) -> None:
         if not self.reachable and self.last_error:
-            log.info("plant %s: service reachable again", self.sid)
+            self.health.recovered()
         self.reachable, self.last_error = True, ""
         self._delay = self.cfg.reconnect_min_s
 
     async def _fail(self, why: str) -> None:
         self.counters.failures += 1
         if why != self.last_error:
-            log.warning("plant %s: %s (retrying, %d tick(s) buffered)", self.sid, why,
-                        len(self.outbox))
+            self.health.failed(self.sid, why, self.buffered)
         self.reachable, self.last_error = False, why
         await asyncio.sleep(self._delay)
         self._delay = min(2 * self._delay, self.cfg.reconnect_max_s)
