@@ -29,7 +29,9 @@ class SessionCreate(_Body):
     params: dict[str, FiniteFloat] | None = Field(
         None, description="any subset of the 19 plant parameters (EKF backends); default nominal"
     )
-    session_id: SessionId | None = Field(None, description="default: a new uuid4")
+    session_id: SessionId | None = Field(
+        None, description="default: a new uuid4 hex; with access keys the id is "
+        "'<tenant>.<session_id>' (the answer says it)")
 
 
 class Sample(_Body):
@@ -100,7 +102,7 @@ class SessionSummary(BaseModel):
 
 
 class SessionPage(BaseModel):
-    total: int = Field(description="open sessions")
+    total: int = Field(description="open sessions (the caller's; an admin's: all)")
     matched: int = Field(description="sessions that match the filter")
     offset: int
     limit: int

@@ -3,6 +3,10 @@
 Constructed in the app's lifespan (never at import), so each app, and each test, reads the
 environment it was started with. Defaults touch loopback only: Zenoh in peer mode listening on
 ``tcp/127.0.0.1:7447``, multicast scouting off, no outgoing connections.
+
+Access (SPEC 7; docs/deploying.md): ``EVAP_API_KEYS`` (keys file), ``EVAP_ALLOW_ANONYMOUS``,
+``EVAP_METRICS_PUBLIC``; on Zenoh ``EVAP_ZENOH_MODE=router`` with ``EVAP_ZENOH_USERS``, TLS
+through ``EVAP_ZENOH_CONFIG``. Without a keys file only loopback clients are served.
 """
 
 from __future__ import annotations
