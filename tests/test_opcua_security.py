@@ -7,16 +7,20 @@ Basic256Sha256 and requires a user: certificates the test makes itself (clients.
 - A server certificate the map does not trust is refused before any session; the message
   names the saved file to trust.
 - A wrong password, or a bridge without security, is refused.
+- The service's access key (SPEC 7) goes with every request; without it the bridge says so.
 """
 
 from __future__ import annotations
 
 import asyncio
 import shutil
+import subprocess
+import sys
 
+import httpx
 import pytest
 from asyncua import Client
-from conftest import free_port, wait_for
+from conftest import ROOT, free_port, wait_for
 from opcua_helpers import ThreadedPlant, bridge_table, drive, plant_table, session_k, start_bridge
 
 from clients.opcua.certs import make_cert_pair
@@ -144,3 +148,43 @@ def test_refused(tmp_path, plant, svc, pki, case):
         assert bridge.stop() == 0, bridge.log()
     assert not plant.writes(0)
     assert WRONG not in bridge.log()
+
+
+def test_the_access_key_is_sent(tmp_path, serve):
+    """With a keys file at the service (SPEC 7), the bridge's key (api_key_file) opens and
+    feeds its session (named <tenant>.<session> by the service; a restarted bridge finds it
+    and goes on); without a key the bridge says what to set and sends nothing."""
+    keys = tmp_path / "keys.txt"
+    r = subprocess.run([sys.executable, "-m", "service.keys", "add", "plant-a", "--role",
+                        "writer", "--file", str(keys)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60, check=True)
+    key_file = tmp_path / "bridge.key"
+    key_file.write_text(r.stdout.strip())
+    key_file.chmod(0o600)
+    svc = serve(EVAP_ZENOH="off", EVAP_API_KEYS=str(keys))
+    plant = ThreadedPlant(n=1, port=free_port(), seed=9)
+    plant.start()
+    plant.advance()
+    try:
+        for run, with_key in enumerate((False, True, True)):  # the third adopts the session
+            path = tmp_path / f"map-{run}.toml"
+            path.write_text(bridge_table(plant.srv.url, svc.url, extra=f'api_key_file = '
+                                         f'"{key_file}"' if with_key else "")
+                            + plant_table(plant, 0, "keyed-0", "ekf"))
+            bridge = start_bridge(path, tmp_path / f"bridge-{run}.log")
+            try:
+                if with_key:
+                    drive(plant, 3)
+                else:
+                    wait_for(lambda b=bridge: "set api_key_env" in b.log(), 60, "the 401")
+                    assert not plant.estimates(0)
+            finally:
+                assert bridge.stop() == 0, bridge.log()
+            assert r.stdout.strip() not in bridge.log()  # the key is never logged
+        got = httpx.get(f"{svc.url}/sessions/plant-a.keyed-0", timeout=10,  # SPEC 7's naming
+                        headers={"authorization": f"Bearer {r.stdout.strip()}"})
+        ks = [w["k"] for w in plant.estimates(0)]
+        assert ks == list(range(len(ks)))  # one session over both keyed runs
+        assert got.status_code == 200 and got.json()["k"] == ks[-1]
+    finally:
+        plant.close()

@@ -106,6 +106,7 @@ class PlantSession:
         self._single = 0  # samples to send one at a time (after a batch was refused)
         self._batch_limit = self.cfg.max_batch
         self._delay = self.cfg.reconnect_min_s
+        self.remote_id = self.sid  # the session's id at the service
         self._headers = {"content-type": "application/json"}
         if self.cfg.api_key is not None:
             self._headers["authorization"] = f"Bearer {self.cfg.api_key.reveal()}"
@@ -156,7 +157,7 @@ class PlantSession:
         body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
         content = json.dumps(body[0] if n == 1 else {"samples": body}, allow_nan=False)
         try:
-            r = await self._request("POST", f"/sessions/{self.sid}/samples", content)
+            r = await self._request("POST", f"/sessions/{self.remote_id}/samples", content)
         except _UnreachableError:
             self._requeue(batch)
             raise
@@ -237,12 +238,16 @@ class PlantSession:
             body["params"] = self.plant.params
         r = await self._request("POST", "/sessions", json.dumps(body))
         if r.status_code == 201:
+            got = r.json()
+            # With access keys the service names it <tenant>.<session>: use its name.
+            self.remote_id = str(got.get("session_id") or self.sid)
             self.acked_k = -1
-            log.info("plant %s: session created (%s)", self.sid, r.json().get("backend"))
+            log.info("plant %s: session %s created (%s)", self.sid, self.remote_id,
+                     got.get("backend"))
             return
         kind, detail = _error(r)
         if r.status_code == 409:
-            info = await self._info()
+            info = await self._info() or await self._find_own()
             if info is None:
                 raise _UnreachableError("the session exists and vanished at once; retrying")
             if adopt and self.plant.backend and info.get("backend") != self.plant.backend:
@@ -257,8 +262,20 @@ class PlantSession:
         raise _UnreachableError(f"cannot create session {self.sid}: {r.status_code} {kind}: "
                                 f"{detail}")
 
+    async def _find_own(self) -> dict | None:
+        """The session this plant's name denotes among the caller's sessions (with access
+        keys its id is ``<tenant>.<session>``)."""
+        r = await self._request("GET", "/sessions")
+        if r.status_code != 200:
+            return None
+        ids = [i for i in r.json().get("sessions", []) if i.endswith("." + self.sid)]
+        if len(ids) != 1:
+            return None
+        self.remote_id = ids[0]
+        return await self._info()
+
     async def _info(self) -> dict | None:
-        r = await self._request("GET", f"/sessions/{self.sid}")
+        r = await self._request("GET", f"/sessions/{self.remote_id}")
         if r.status_code == 404:
             return None
         if r.status_code != 200:
