@@ -15,7 +15,8 @@ ring buffer, the filter's own bounded state); the number of sessions is bounded
 Tenancy (SPEC 7) is enforced here, once, in the lookups: a lookup with a ``scope`` (a tenant)
 finds only that tenant's sessions, ids ``<tenant>.<name>`` (:mod:`service.access.tenancy`),
 and answers any other id exactly as an unknown one; ``create`` with a tenant names the
-session in its namespace.
+session in its namespace, and lookups name it the same way (``<name>`` alone is
+``<tenant>.<name>``).
 
 Every committed estimate goes, once, to the store's ``estimate_listeners`` (the Zenoh bridge,
 the event hub of ``/sessions/{id}/events``); every removed session to its ``close_listeners``.
@@ -298,14 +299,18 @@ class SessionStore:
         self.batchers[s.backend.name].notify(s)
 
     def get(self, sid: str, scope: str | None = None) -> Session:
-        """The session ``sid``; unknown, or outside ``scope``: the same 404, the same body."""
-        s = self._sessions.get(sid)
-        if s is None or not in_scope(sid, scope):
+        """The session ``sid`` of ``scope``; unknown, or another tenant's: the same 404 with
+        the same body. A tenant may name its sessions with or without its prefix, as
+        ``create`` takes them (``line-3`` is ``<tenant>.line-3``)."""
+        s = self.find(sid, scope)
+        if s is None:
             raise UnknownSessionError(f"no session {sid!r}")
         return s
 
     def find(self, sid: str, scope: str | None = None) -> Session | None:
-        return self._sessions.get(sid) if in_scope(sid, scope) else None
+        # namespaced() keeps an id already in the scope's namespace and prefixes any other,
+        # so another tenant's id can only ever name a session of the caller's own
+        return self._sessions.get(sid if scope is None else namespaced(scope, sid))
 
     def get_or_create(self, sid: str) -> Session:
         """The session ``sid``, created with the default backend if unknown (Zenoh path)."""
