@@ -294,7 +294,12 @@ def test_roles(server, keys, acme):
         "session_id"]
     assert sid == "acme.roles"  # the tenant's namespace
     assert acme.post(f"/sessions/{sid}/samples", json=GOOD).json()["k"] == 0
-    assert reader.get(f"/sessions/{sid}").json()["k"] == 0
+    # the tenant may name it as it created it, without the prefix (the fast path too)
+    assert acme.get("/sessions/roles").json()["session_id"] == sid
+    r = acme.post("/sessions/roles/samples", json={"samples": [GOOD]})
+    assert r.json()["estimates"][0]["k"] == 1
+    assert acme.post("/sessions", json={"session_id": "roles"}).status_code == 409
+    assert reader.get(f"/sessions/{sid}").json()["k"] == 1
     assert reader.get("/sessions").json()["sessions"] == [sid]
     for method, path, body in [("POST", "/sessions", {"backend": "ekf"}),
                                ("POST", f"/sessions/{sid}/samples", GOOD),
@@ -302,11 +307,12 @@ def test_roles(server, keys, acme):
         r = reader.request(method, path, json=body)
         assert r.status_code == 403 and r.json()["error"] == "forbidden", (method, path)
         assert "reader" in r.json()["detail"] and "writer" in r.json()["detail"]
-    assert reader.get(f"/sessions/{sid}").json()["k"] == 0  # nothing changed
+    assert reader.get(f"/sessions/{sid}").json()["k"] == 1  # nothing changed
     assert reader.get("/metrics").status_code == 200
     admin = httpx.Client(base_url=server.url, timeout=30.0, headers=bearer(keys["admin"]))
     assert sid in admin.get("/sessions").json()["sessions"]
-    assert admin.post(f"/sessions/{sid}/samples", json=GOOD).json()["k"] == 1
+    assert admin.get("/sessions/roles").status_code == 404  # an admin names ids in full
+    assert admin.post(f"/sessions/{sid}/samples", json=GOOD).json()["k"] == 2
     assert admin.delete(f"/sessions/{sid}").status_code == 204
     reader.close()
     admin.close()
