@@ -195,6 +195,7 @@ REFUSED: list[tuple[str, list[bytes]]] = [
     ("key with a tab", [b"Authorization: Bearer evap_abc\tdef"]),
     ("basic", [b"Authorization: Basic YWNtZTpwdw=="]),
     ("huge", [b"Authorization: Bearer " + b"A" * 12000]),
+    ("a megabyte", [b"Authorization: Bearer " + b"A" * 1_000_000]),
     ("non-ascii", [b"Authorization: Bearer \xe9\xff"]),
     ("two headers", [b"Authorization: Bearer x", b"Authorization: Bearer y"]),
     ("a cookie that no key made", [b"Cookie: evap_dashboard=abc.99999999999.00"])]
