@@ -25,7 +25,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
-from service.access import authenticate
+from service.access import authenticate, key_entry
 from service.access.cookie import COOKIE_NAME
 from service.errors import InvalidInputError, UnauthorizedError
 from service.http_errors import error_responses
@@ -71,15 +71,11 @@ async def login(request: Request, who: KeyReaderDep) -> JSONResponse:
     out = JSONResponse({"tenant": who.tenant, "role": who.role.name, "sees_all": who.sees_all,
                         "cookie": access.keys is not None})
     if access.keys is not None:
-        entry = access.keys.match(_bearer_key(request))
+        entry = key_entry(request.scope, access)  # the key's entry (401 if revoked meanwhile)
         out.set_cookie(COOKIE_NAME, access.cookie_for(entry), max_age=access.cookies.max_age_s,
                        path="/", httponly=True, samesite="strict",
                        secure=request.url.scheme == "https")
     return out
-
-
-def _bearer_key(request: Request) -> str:
-    return request.headers["authorization"].split(None, 1)[1].strip()
 
 
 @router.get("/dashboard/api/me", include_in_schema=False)
