@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -142,3 +143,17 @@ def test_stale_off_and_a_scale_that_overflows():
                     "ns=2;s=c": [(0.0, 49.0, "Good")]})
     got = sampling.take(p, h, 1.0, 1e9)  # very old values: no staleness when stale_s = 0
     assert isinstance(got, sampling.Gap) and got.reason == "not_a_number"  # 2 * 1e308
+
+
+@pytest.mark.parametrize("name", ["bridge.example.toml", "bridge-secure.example.toml"])
+def test_the_example_maps_load(tmp_path, monkeypatch, name):
+    from clients.opcua.certs import make_cert_pair
+
+    shutil.copy(ROOT / "deploy" / "opcua" / name, tmp_path / name)
+    make_cert_pair(tmp_path / "pki", "bridge", "urn:evap-metafilter:opcua-bridge")
+    make_cert_pair(tmp_path / "pki", "plant", "urn:evap-metafilter:opcua-plant", server=True)
+    monkeypatch.setenv("EVAP_API_KEY", "k")
+    monkeypatch.setenv("EVAP_OPCUA_PASSWORD", "p")
+    cfg = load(tmp_path / name)
+    assert [p.session for p in cfg.plants] == ["evap-7"]
+    assert cfg.security.encrypted == ("secure" in name)

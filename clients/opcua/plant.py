@@ -67,7 +67,7 @@ WRITE_NODES = {"X2_hat": ua.VariantType.Double, "P2_hat": ua.VariantType.Double,
                "in_support": ua.VariantType.Boolean, "k": ua.VariantType.Int64,
                "status": ua.VariantType.String, "gaps": ua.VariantType.Int64}
 F200_UNITS = {"kg/min": 1.0, "t/h": 60.0 / 1000.0}  # plant value = class value * factor
-KEEP = 100_000  # steps and writes remembered per plant
+KEEP = 3600  # samples and writes remembered per plant (an hour at 1 s), by default
 
 
 class SimulatedPlants:
@@ -119,7 +119,8 @@ class PlantServer:
                  inputs: tuple[str, ...] = ("prbs",), seed: int = 0, f200_unit: str = "kg/min",
                  certificate: Path | None = None, private_key: Path | None = None,
                  trust: Path | None = None, user: str | None = None,
-                 password: str | None = None, application_uri: str = APPLICATION_URI):
+                 password: str | None = None, application_uri: str = APPLICATION_URI,
+                 keep: int = KEEP):
         self.n, self.url = n, f"opc.tcp://{host}:{port}/"
         self.f200_factor = F200_UNITS[f200_unit]
         kinds = [inputs[i % len(inputs)] for i in range(n)]
@@ -137,8 +138,11 @@ class PlantServer:
         self._password_digest = hashlib.sha256(password.encode()).digest() if password else None
         self.application_uri = application_uri
         self.k = -1  # the last sample written
-        self.steps: list[deque] = [deque(maxlen=KEEP) for _ in range(n)]  # (time, u, y, x)
-        self.writes: list[deque] = [deque(maxlen=KEEP) for _ in range(n)]
+        # What each plant served (time, u, y, x), by time in 0.1 ms, and what the bridge
+        # wrote to it: the last ``keep`` of each, for the RMSE report and for tests.
+        self.keep = keep
+        self.steps: list[dict[int, tuple]] = [{} for _ in range(n)]
+        self.writes: list[deque] = [deque(maxlen=keep) for _ in range(n)]
         self.status: dict[tuple[int, str], ua.StatusCode] = {}
         self.rejected: list[Path] = []
         self._last_time = 0.0
@@ -229,7 +233,10 @@ class PlantServer:
         iserver = self.server.iserver
         for i, (kind, row) in enumerate(self.where):
             u, y, x = (a[row] for a in rows[kind])
-            self.steps[i].append((now, u.copy(), float(y), x.copy()))
+            steps = self.steps[i]
+            steps[_time_key(now)] = (now, u.copy(), float(y), x.copy())
+            if len(steps) > self.keep:
+                del steps[next(iter(steps))]  # the oldest (dicts keep insertion order)
             values = {"P100": u[0], "F200": u[1] * self.f200_factor, "P2": y,
                       "X2_true": x[0], "P2_true": x[1]}
             for name, value in values.items():
@@ -273,8 +280,10 @@ class PlantServer:
     def step_at(self, i: int, source_time: float) -> tuple | None:
         """Plant ``i``'s sample ``(time, u, y, x)`` whose source timestamp is ``source_time``
         (to within a millisecond: OPC UA times are 100 ns ticks)."""
-        for s in reversed(self.steps[i]):
-            if abs(s[0] - source_time) < 5e-4:
+        key = _time_key(source_time)
+        for k in (key, key - 1, key + 1):  # a DateTime is 100 ns ticks: rounding
+            s = self.steps[i].get(k)
+            if s is not None and abs(s[0] - source_time) < 5e-4:
                 return s
         return None
 
@@ -293,6 +302,11 @@ class PlantServer:
             else:
                 parts.append(f"Plant{i + 1} ({self.kinds[i]}): no estimates yet")
         return "; ".join(parts)
+
+
+def _time_key(t: float) -> int:
+    """A sample's time [s] as an integer of 0.1 ms (samples are at least 1 ms apart)."""
+    return round(t * 1e4)
 
 
 class _OneUser(UserManager):
@@ -342,6 +356,13 @@ def write_map(path: Path, srv: PlantServer, service: str, backend: str | None,
     lines = ["# Written by python -m clients.opcua_plant --write-map; format: docs/opcua.md",
              "[bridge]", f'server = "{srv.url.rstrip("/")}"', f"period_s = {period_s}",
              "stale_s = 5.0", f'service = "{service}"', ""]
+    cert = srv.security[0]
+    if cert is not None:  # the bridge's own pair and the user are the operator's to fill in
+        lines += ["[security]  # the plant serves Basic256Sha256 only",
+                  '# certificate = "pki/bridge-cert.der"', '# private_key = "pki/bridge-key.pem"',
+                  f'server_certificate = "{cert.resolve()}"',
+                  *([f'user = "{srv.user}"', 'password_env = "EVAP_OPCUA_PASSWORD"']
+                    if srv.user else []), ""]
     scale = 1.0 / srv.f200_factor
     for i in range(srv.n):
         f200 = f'"{srv.node_id(i, "F200")}"' if scale == 1.0 else \
@@ -401,7 +422,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--password-env", help="environment variable holding the user's password")
     p.add_argument("--password-file", type=Path, help="file holding the user's password")
     p.add_argument("--report-s", type=float, default=30.0,
-                   help="log the estimates' RMSE against the true state this often")
+                   help="log the estimates' RMSE against the true state this often (0: never)")
+    p.add_argument("--keep", type=int, default=KEEP,
+                   help="samples and estimate writes remembered per plant (for that report)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -418,10 +441,10 @@ def main(argv: list[str] | None = None) -> int:
     password = _secret(a.password_env, a.password_file)
     if bool(a.user) != bool(password):
         p.error("--user needs --password-env or --password-file")
-    if a.plants < 1 or not math.isfinite(a.period) or a.period <= 0:
-        p.error("--plants >= 1 and --period > 0")
+    if a.plants < 1 or a.keep < 1 or not math.isfinite(a.period) or a.period <= 0:
+        p.error("--plants >= 1, --keep >= 1 and --period > 0")
     srv = PlantServer(a.plants, a.port, a.host, kinds, a.seed, a.f200_unit, a.certificate,
-                      a.private_key, a.trust, a.user, password, a.application_uri)
+                      a.private_key, a.trust, a.user, password, a.application_uri, a.keep)
     return asyncio.run(_serve(srv, a))
 
 
