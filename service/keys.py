@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeysFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a folder that cannot be made, a file that cannot be written
+        print(f"error: {path}: {exc.strerror}", file=sys.stderr)
+        return 2
     return 0
 
 

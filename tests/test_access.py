@@ -99,7 +99,7 @@ def test_malformed_keys_file_stops_the_start(tmp_path):
 
 
 def test_keys_cli_prints_the_key_once_and_stores_its_digest(tmp_path):
-    path = tmp_path / "keys.txt"
+    path = tmp_path / "secrets" / "keys.txt"  # a folder not made yet, as in the README
     cli = [sys.executable, "-m", "service.keys"]
     made = subprocess.run(cli + ["add", "acme", "--role", "writer", "--file", str(path)],
                           cwd=ROOT, capture_output=True, text=True, check=True)
@@ -107,6 +107,7 @@ def test_keys_cli_prints_the_key_once_and_stores_its_digest(tmp_path):
     assert made.stdout == key + "\n" and len(key) >= 27  # alone on stdout; >= 128 bits
     assert key not in path.read_text() and digest(key).hex() in path.read_text()
     assert oct(path.stat().st_mode & 0o777) == "0o600"
+    assert oct(path.parent.stat().st_mode & 0o777) == "0o700"
     entry = KeySet.load(path).match(key)
     assert (entry.tenant, entry.role) == ("acme", Role.writer)
     assert KeySet.load(path).match(key + "x") is None
@@ -116,6 +117,16 @@ def test_keys_cli_prints_the_key_once_and_stores_its_digest(tmp_path):
     subprocess.run(cli + ["revoke", entry.key_id[:10], "--file", str(path)], cwd=ROOT,
                    check=True, capture_output=True)
     assert KeySet.load(path).match(key) is None
+
+
+def test_keys_cli_says_which_file_it_cannot_write(tmp_path):
+    (tmp_path / "a-file").write_text("")
+    path = tmp_path / "a-file" / "keys.txt"  # under a file: no folder can be made there
+    run = subprocess.run([sys.executable, "-m", "service.keys", "add", "acme", "--role",
+                          "reader", "--file", str(path)], cwd=ROOT, capture_output=True,
+                         text=True)
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr.startswith(f"error: {path}") and "Traceback" not in run.stderr
 
 
 def _scope(client, headers=(), method="GET") -> dict:

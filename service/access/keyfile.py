@@ -140,6 +140,8 @@ def add_key(path: Path, tenant: str, role: Role, note: str = "") -> str:
     path = Path(path)
     if path.exists():
         KeySet.load(path)  # refuse to append to a malformed file
+    else:  # a new secrets folder is the owner's alone, like the file
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     key = new_key()
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     comment = f"# added {stamp}" + (f" {note}" if note else "")
