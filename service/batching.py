@@ -13,8 +13,10 @@ batched model evaluation. Before a round the batcher waits until the oldest queu
 A sample whose step fails (non-finite estimate) leaves its filter unchanged and fails its job;
 the job's later samples are not applied, other jobs go on.
 
-This module owns the job type; it knows a session only as the :class:`Queued` protocol (what a
-round reads and writes of it), so :mod:`service.sessions` imports it and not the other way.
+This module owns the job type and a session's :class:`SampleQueue` (its FIFO of jobs and the
+counters ``pending`` and ``busy``: written here and nowhere else); it knows a session only as
+the :class:`Queued` protocol (what a round reads and writes of it), so :mod:`service.sessions`
+imports it and not the other way. It imports no web or Zenoh layer.
 """
 
 from __future__ import annotations
@@ -46,14 +48,73 @@ if TYPE_CHECKING:
 log = logging.getLogger("evap.batching")
 
 
+class SampleQueue:
+    """One session's queued jobs, in arrival order, and its counters: ``pending`` (samples
+    queued and not yet taken by a round; kept, not summed: O(1)) and ``busy`` (samples of it
+    are in a round right now). The one place these are written."""
+
+    __slots__ = ("_jobs", "pending", "busy")
+
+    def __init__(self) -> None:
+        self._jobs: deque[Job] = deque()
+        self.pending = 0
+        self.busy = False
+
+    def __len__(self) -> int:
+        return len(self._jobs)
+
+    def __bool__(self) -> bool:
+        return bool(self._jobs)
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued and nothing in a round."""
+        return not self._jobs and not self.busy
+
+    def oldest_arrival(self) -> float:
+        return self._jobs[0].arrived
+
+    def push(self, job: Job) -> None:
+        self._jobs.append(job)
+        self.pending += job.n
+
+    def take(self, at_most: int) -> list[tuple[Job, int]]:
+        """Up to ``at_most`` samples, oldest first, for a round (marks the queue busy if any)."""
+        samples: list[tuple[Job, int]] = []
+        for job in self._jobs:
+            while job.taken < job.n and len(samples) < at_most:
+                samples.append((job, job.taken))
+                job.taken += 1
+            if len(samples) >= at_most:
+                break
+        while self._jobs and self._jobs[0].taken == self._jobs[0].n:
+            self._jobs.popleft()
+        self.pending -= len(samples)
+        if samples:
+            self.busy = True
+        return samples
+
+    def round_done(self) -> None:
+        self.busy = False
+
+    def drop(self, job: Job) -> None:
+        """Forget ``job``'s samples not taken yet (a sample of it failed)."""
+        if job in self._jobs:
+            self._jobs.remove(job)
+            self.pending -= job.n - job.taken
+
+    def fail_all(self, err: EvapError) -> None:
+        while self._jobs:
+            self._jobs.popleft().fail(err)
+        self.pending = 0
+
+
 class Queued(Protocol):
-    """A session as the batcher sees it (:class:`service.sessions.Session` is one): its FIFO
-    of jobs, its filter (None until open), whether a round holds it, why it was closed."""
+    """A session as the batcher sees it (:class:`service.sessions.Session` is one): its
+    queue, its filter (None until open), why it was closed."""
 
     filter: Any
-    queue: deque[Job]
-    pending: int  # samples in ``queue`` not yet taken by a round
-    busy: bool
+    queue: SampleQueue
     closed: str | None
     k: int
 
@@ -197,10 +258,11 @@ class MicroBatcher:
 
     def notify(self, session: Queued) -> None:
         """``session`` may have queued samples: schedule it (no-op until its filter is open)."""
-        if session.filter is None or session.closed or session.busy or not session.queue:
+        q = session.queue
+        if session.filter is None or session.closed or q.busy or not q:
             return
         if session not in self._ready:
-            self._ready[session] = session.queue[0].arrived
+            self._ready[session] = q.oldest_arrival()
             self._wake.set()
 
     def discard(self, session: Queued) -> None:
@@ -241,18 +303,8 @@ class MicroBatcher:
     def _take_from(self, sessions: list[Queued]) -> list[Lane]:
         lanes = []
         for session in sessions:
-            samples: list[tuple[Job, int]] = []
-            for job in session.queue:
-                while job.taken < job.n and len(samples) < self.backend.per_session:
-                    samples.append((job, job.taken))
-                    job.taken += 1
-                if len(samples) >= self.backend.per_session:
-                    break
-            while session.queue and session.queue[0].taken == session.queue[0].n:
-                session.queue.popleft()
-            session.pending -= len(samples)
+            samples = session.queue.take(self.backend.per_session)
             if samples:
-                session.busy = True
                 lanes.append((session, session.filter, samples))
         return lanes
 
@@ -260,7 +312,7 @@ class MicroBatcher:
         """Event loop: commit the estimates to the sessions, resolve jobs, publish."""
         counts: Counter[str] = Counter()
         for (session, _, _), items in zip(lanes, results, strict=True):
-            session.busy = False
+            session.queue.round_done()
             for job, n, r in items:
                 if session.closed:
                     job.fail(session.closed_error())
@@ -278,9 +330,7 @@ class MicroBatcher:
                 else:
                     err = _error_for(r, job, n, session.k + 1)
                     job.fail(err)
-                    if job in session.queue:  # its samples not taken yet are dropped
-                        session.queue.remove(job)
-                        session.pending -= job.n - job.taken
+                    session.queue.drop(job)  # its samples not taken yet are dropped
             self.notify(session)
         for transport, c in counts.items():
             self.backend.samples[transport].inc(c)

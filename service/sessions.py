@@ -28,7 +28,6 @@ import asyncio
 import logging
 import time
 import uuid
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,7 +36,7 @@ import numpy as np
 
 from service.access.tenancy import MAX_SESSION_ID, in_scope, namespaced
 from service.backends import Backend, Backends
-from service.batching import Job, MicroBatcher, Outcome
+from service.batching import Job, MicroBatcher, Outcome, SampleQueue
 from service.errors import (
     BackloggedError,
     BatchTooLargeError,
@@ -142,15 +141,21 @@ class Session:
     last: Estimate | None = None
     n_outside_support: int = 0  # samples whose input lay outside the model's input support
     rate: RateMeter = field(default_factory=RateMeter)
-    queue: deque[Job] = field(default_factory=deque)
-    pending: int = 0  # samples queued and not yet taken by a round (kept, not summed: O(1))
-    busy: bool = False  # samples of it are in a round right now
+    queue: SampleQueue = field(default_factory=SampleQueue)  # its jobs, pending, busy
     closed: str | None = None  # why it was closed, once closed
     open_task: asyncio.Task | None = None
+    version: int = 0  # commits so far in this process: a snapshot is due when it changed
+    restored: dict | None = None  # restored from a snapshot: at_k, snapshot_at, clean, ...
+    notice_due: bool = False  # after a crash: say so on evap/<id>/error before the next one
+
+    @property
+    def pending(self) -> int:
+        return self.queue.pending
 
     def commit(self, est: Estimate, u: np.ndarray, y: np.ndarray) -> None:
         self.k, self.last = est.k, est
         self.window.push(u, y, est)
+        self.version += 1
         if est.in_support is False:
             self.n_outside_support += 1
 
@@ -172,6 +177,12 @@ class Session:
         if support is not None:
             out["input_support"] = support.as_dict()
             out["n_outside_support"] = self.n_outside_support
+        model = self.backend.model_of(self.filter)
+        if model is not None:
+            out["model"] = model
+        if self.restored is not None:
+            out["restored_at_k"] = self.restored["at_k"]
+            out["restored"] = self.restored
         return out
 
     def summary(self, now: float) -> dict:
@@ -333,8 +344,7 @@ class SessionStore:
                              f"{self.settings.max_pending} (EVAP_MAX_PENDING)")
         job = Job(s, U, Y, transport,
                   outcome if outcome is not None else asyncio.get_running_loop().create_future())
-        s.queue.append(job)
-        s.pending += n
+        s.queue.push(job)
         s.last_seen, s.last_seen_at = job.arrived, time.time()
         s.rate.add(job.arrived, n)
         # Even an inline backend steps in the batcher's next round, not here: the samples of
@@ -357,10 +367,7 @@ class SessionStore:
         batcher = self.batchers.get(s.backend.name)
         if batcher is not None:
             batcher.discard(s)
-        err = err or s.closed_error()
-        while s.queue:
-            s.queue.popleft().fail(err)
-        s.pending = 0
+        s.queue.fail_all(err or s.closed_error())
         if s.filter is not None:
             f, s.filter = s.filter, None
             fut = asyncio.get_running_loop().run_in_executor(s.backend.executor,
@@ -376,8 +383,8 @@ class SessionStore:
         """Close the sessions without queued samples idle for ``idle_timeout_s``."""
         now = time.monotonic() if now is None else now
         idle = [s for s in self._sessions.values()
-                if now - s.last_seen > self.settings.idle_timeout_s and not s.queue
-                and not s.busy and s.filter is not None]
+                if now - s.last_seen > self.settings.idle_timeout_s and s.queue.idle
+                and s.filter is not None]
         for s in idle:
             self._remove(s, f"evicted after {self.settings.idle_timeout_s:g} s idle")
         if idle:
