@@ -14,19 +14,30 @@ thread-safe) is ever called from.
   no parameters. If the model file is missing the service runs without it. Each of its
   estimates carries ``in_support`` (:mod:`service.support`: the input within the range the
   model was trained on).
+
+Every backend can ``snapshot`` a filter (plain data: numbers and numpy arrays, taken on the
+event loop between rounds) and ``restore`` filters from such snapshots (worker thread): the
+EKFs' counter, prior state and covariance and last posterior, exactly; the meta-filter's raw
+window and window-scheme counters, never its KV cache (the model rebuilds it). The meta
+backend swaps its model under load (:meth:`MetaBackend.prepare`, ``begin_swap``,
+``migrate_some``): a session is served by one engine per sample, the old one until its
+window has been rebuilt in the new one. This module imports no web or Zenoh layer.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from service import plant
 from service.errors import (
+    EvapError,
     InvalidParamsError,
     ModelNotLoadedError,
     TooManySessionsError,
@@ -40,6 +51,21 @@ from service.support import InputSupport, read_input_support
 log = logging.getLogger("evap.backends")
 
 BACKEND_NAMES = ("meta_filter", "ekf", "ekf_augmented")
+# What /readyz and session info say of a model's training (meta.json "training" holds more,
+# e.g. the whole validation history).
+TRAINING_KEYS = ("preset", "iters", "seed", "weights", "final_val", "n_params", "wall_time_s",
+                 "untrained", "torch")
+MIGRATE_CHUNK = 16  # sessions whose windows one job rebuilds in a new model (between rounds)
+
+
+class ModelRejectedError(EvapError):
+    """A model file that failed a check before a swap: the running model stays."""
+
+    status, kind = 422, "model_rejected"
+
+
+class SwapInProgressError(EvapError):
+    status, kind = 409, "swap_in_progress"
 
 
 class Backend:
@@ -79,6 +105,28 @@ class Backend:
 
     def close(self, f: Any) -> None:  # worker thread
         pass
+
+    def snapshot(self, f: Any) -> dict:
+        """Event loop, between rounds: the filter's state as plain data (copies)."""
+        raise NotImplementedError
+
+    def restore_many(self, params: list, states: list[dict]) -> list:  # worker thread
+        """Filters brought to ``states`` (:meth:`snapshot`), one per state; an item is the
+        exception (``ValueError``: the state does not fit) where one could not be."""
+        out = []
+        for p, st in zip(params, states, strict=True):
+            try:
+                out.append(self.restore(p, st))
+            except (ValueError, KeyError, TypeError) as exc:
+                out.append(ValueError(f"cannot restore a {self.name} filter: {exc}"))
+        return out
+
+    def restore(self, p: np.ndarray | None, state: dict) -> Any:  # worker thread
+        raise NotImplementedError
+
+    def model_of(self, f: Any) -> dict | None:
+        """The model that answers for filter ``f`` (None: the backend has no model file)."""
+        return None
 
     def step_many(self, filters: list, U: np.ndarray, Y: np.ndarray) -> list:  # worker thread
         """``U`` (B, 2), ``Y`` (B, 1): one sample for each of B distinct filters; result i is
@@ -122,6 +170,14 @@ class EKFBackend(Backend):
     def open(self, p):
         return self._cls(p)
 
+    def snapshot(self, f):
+        return f.state()
+
+    def restore(self, p, state):
+        f = self._cls(p)
+        f.set_state(state)
+        return f
+
     def step_many(self, filters, U, Y):
         out: list[Estimate | Exception] = []
         for f, u, y in zip(filters, U, Y, strict=True):
@@ -132,8 +188,27 @@ class EKFBackend(Backend):
         return out
 
 
+class MetaHandle:
+    """A meta-filter session's filter: the engine that serves it and its stream there, one
+    tuple assigned at once (a model swap moves it to the new engine between rounds; the event
+    loop may read it meanwhile)."""
+
+    __slots__ = ("current",)
+
+    def __init__(self, engine, stream):
+        self.current = (engine, stream)
+
+
+def model_identity(engine) -> dict:
+    """Which model answers: its file's digest, its path, a summary of its training."""
+    training = engine.meta.get("training") or {}
+    return {"digest": engine.digest, "path": engine.model_path,
+            "training": {k: training[k] for k in TRAINING_KEYS if k in training}}
+
+
 class MetaBackend(Backend):
-    """``meta_filter``: streams of one :class:`service.filters.meta.MetaFilterEngine`."""
+    """``meta_filter``: streams of one :class:`service.filters.meta.MetaFilterEngine`, or of
+    two while a model swap moves the sessions from the old engine to the new one."""
 
     name = "meta_filter"
 
@@ -143,19 +218,92 @@ class MetaBackend(Backend):
         self.max_batch = settings.max_microbatch
         self.per_session = 16
         self.engine = None
+        self.old_engine = None  # during a swap: the engine the unmoved sessions are on
+        self._handles: set[MetaHandle] = set()  # open ones (worker thread)
         self._settings = settings
 
-    def load(self) -> None:  # worker thread: the engine is only ever touched from there
+    def _engine(self, path: Path):
+        """A new engine on ``path`` with its input support (any thread: a new object)."""
         from service.filters import meta
 
         self._capacity_error = meta.CapacityError
-        self.engine = meta.MetaFilterEngine(self._settings.model,
-                                            max_streams=self._settings.max_sessions,
-                                            threads=self._settings.threads,
-                                            kv_bf16=self._settings.kv_cache == "bfloat16")
-        self.n_ctx = int(self.engine.n_ctx)
-        self.input_support = read_input_support(self.engine.meta)
+        engine = meta.MetaFilterEngine(path, max_streams=self._settings.max_sessions,
+                                       threads=self._settings.threads,
+                                       kv_bf16=self._settings.kv_cache == "bfloat16")
+        engine.input_support = read_input_support(engine.meta)
+        return engine
 
+    def load(self, path: Path | None = None) -> None:  # worker thread
+        self.engine = self._engine(path or self._settings.model)
+        self.n_ctx = int(self.engine.n_ctx)
+        self.input_support = self.engine.input_support
+
+    @property
+    def model(self) -> dict:
+        return model_identity(self.engine)
+
+    # --- model swap ----------------------------------------------------------------------
+    def prepare(self, path: Path):  # a thread of its own: loading must not stop the rounds
+        """The engine of the model file at ``path`` once it passed every check (it loads,
+        its meta.json is valid, it keeps the running model's window scheme, a dry step is
+        finite); :class:`ModelRejectedError` with the reason otherwise."""
+        path = Path(path)
+        if not path.is_file():
+            raise ModelRejectedError(f"no model file at {path}")
+        try:
+            engine = self._engine(path)
+        except Exception as exc:  # torch's own errors, a meta.json without its keys, ...
+            raise ModelRejectedError(f"{path} does not load as a meta-filter model: "
+                                     f"{type(exc).__name__}: {exc}") from None
+        if (engine.n_ctx, engine.anchor) != (self.engine.n_ctx, self.engine.anchor):
+            raise ModelRejectedError(
+                f"{path} has another window scheme (n_ctx {engine.n_ctx}, anchor "
+                f"{engine.anchor}; running: {self.engine.n_ctx}, {self.engine.anchor}): the "
+                "sessions' windows cannot carry over; restart the service with it instead")
+        stream = engine.open()
+        try:
+            u = np.array([plant.U_S], dtype=np.float64)
+            y = np.array([[plant.X_S[1]]], dtype=np.float64)
+            r = engine.step_many([stream], u, y)[0]
+        finally:
+            engine.close(stream)
+        if not isinstance(r, Estimate) or not (np.isfinite(r.x_hat).all()
+                                               and np.isfinite(r.x_std).all()):
+            raise ModelRejectedError(f"{path}: a dry step at the nominal operating point is "
+                                     f"not finite ({r})")
+        if engine.digest == self.engine.digest:
+            raise ModelRejectedError(f"{path} is the model running now ({engine.digest})")
+        return engine
+
+    def begin_swap(self, engine) -> None:  # worker thread, between rounds
+        """From now on new sessions open on ``engine``; the others move by ``migrate_some``."""
+        self.old_engine, self.engine = self.engine, engine
+        self.input_support = engine.input_support
+
+    def migrate_some(self, n: int = MIGRATE_CHUNK) -> int:  # worker thread, between rounds
+        """Move up to n sessions from the old engine to the new one (their caches rebuilt
+        from their windows); returns how many are left. The old engine goes at 0."""
+        old, new = self.old_engine, self.engine
+        if old is None:
+            return 0
+        todo = [h for h in self._handles if h.current[0] is old][:n]
+        streams = [new.open() for _ in todo]
+        try:
+            new.restore_states(streams, [old.state_of(h.current[1]) for h in todo])
+        except BaseException:
+            for st in streams:
+                new.close(st)
+            raise
+        for h, st in zip(todo, streams, strict=True):
+            stale = h.current[1]
+            h.current = (new, st)
+            old.close(stale)
+        left = sum(1 for h in self._handles if h.current[0] is old)
+        if left == 0:
+            self.old_engine = None  # its cache is freed with it
+        return left
+
+    # --- sessions --------------------------------------------------------------------------
     def check_params(self, params):
         if params:
             raise InvalidParamsError(
@@ -165,16 +313,61 @@ class MetaBackend(Backend):
 
     def open(self, p):
         try:
-            return self.engine.open()
+            h = MetaHandle(self.engine, self.engine.open())
         except self._capacity_error as exc:
             raise TooManySessionsError(f"meta_filter engine is full: {exc}") from None
+        self._handles.add(h)
+        return h
 
-    def close(self, stream):
-        self.engine.close(stream)
+    def close(self, h):
+        engine, stream = h.current
+        engine.close(stream)
+        self._handles.discard(h)
+
+    def snapshot(self, h):
+        engine, stream = h.current
+        return engine.state_of(stream)
+
+    def restore_many(self, params, states):
+        out: list = [None] * len(states)
+        fits, handles = [], []
+        for i, st in enumerate(states):
+            try:
+                self.engine.check_state(st)
+            except (ValueError, KeyError, TypeError) as exc:
+                out[i] = ValueError(f"cannot restore a meta_filter stream: {exc}")
+                continue
+            fits.append(i)
+        for i in fits:
+            try:
+                handles.append(self.open(None))
+            except TooManySessionsError as exc:
+                out[i] = exc
+        fits = fits[:len(handles)]
+        self.engine.restore_states([h.current[1] for h in handles], [states[i] for i in fits])
+        for i, h in zip(fits, handles, strict=True):
+            out[i] = h
+        return out
+
+    def model_of(self, h):
+        return model_identity(h.current[0]) if h is not None else self.model
 
     def step_many(self, filters, U, Y):
-        out = self.engine.step_many(filters, U, Y)
-        inside = self.input_support.contains(np.asarray(U, dtype=np.float64))
+        engines = {h.current[0] for h in filters}
+        if len(engines) == 1:  # always but during a swap
+            return self._step(engines.pop(), [h.current[1] for h in filters], U, Y)
+        out: list = [None] * len(filters)
+        for engine in engines:
+            rows = [i for i, h in enumerate(filters) if h.current[0] is engine]
+            for i, r in zip(rows, self._step(engine, [filters[i].current[1] for i in rows],
+                                             U[rows], Y[rows]), strict=True):
+                out[i] = r
+        return out
+
+    @staticmethod
+    def _step(engine, streams, U, Y):
+        out = engine.step_many(streams, U, Y)
+        inside = engine.input_support.contains(np.asarray(U, dtype=np.float64))
         # Estimate(...) rather than dataclasses.replace: replace introspects the fields on
         # every call, which measured as the worker's largest cost after the model itself.
         return [Estimate(r.k, r.x_hat, r.x_std, bool(ok)) if isinstance(r, Estimate) else r
@@ -189,6 +382,7 @@ class Backends:
         self.metrics = metrics
         self._by_name: dict[str, Backend] = {}
         self.model_error: str | None = "not loaded yet"
+        self._swap: asyncio.Task | None = None  # the swap in progress
 
     async def start(self, loop) -> None:
         """Build the EKF backends (warming their compiled step) and try to load the model."""
@@ -216,6 +410,41 @@ class Backends:
     @property
     def model_loaded(self) -> bool:
         return self.model_error is None
+
+    @property
+    def model(self) -> dict | None:
+        """The model that answers new ``meta_filter`` sessions (digest, path, training)."""
+        meta = self._by_name.get("meta_filter")
+        return meta.model if meta is not None else None
+
+    @property
+    def swapping(self) -> bool:
+        return self._swap is not None
+
+    async def swap_model(self, path: Path) -> dict:
+        """Load the model file at ``path`` beside the running one, check it, then move every
+        ``meta_filter`` session to it, a chunk between rounds, while samples keep flowing.
+        Returns the new model's identity once the swap is complete;
+        :class:`ModelRejectedError` (nothing changed) for a file that fails a check."""
+        meta = self._by_name.get("meta_filter")
+        if meta is None:
+            raise ModelNotLoadedError("no meta_filter model is running to swap: start the "
+                                      f"service with one ({self.model_error})")
+        if self._swap is not None:
+            raise SwapInProgressError("a model swap is in progress; try again once it is done")
+        self._swap = asyncio.current_task()
+        try:
+            engine = await asyncio.to_thread(meta.prepare, Path(path))
+            loop = asyncio.get_running_loop()
+            old = meta.model
+            await loop.run_in_executor(meta.executor, meta.begin_swap, engine)
+            log.info("model swap: %s -> %s (%s)", old["digest"], engine.digest, path)
+            while await loop.run_in_executor(meta.executor, meta.migrate_some):
+                pass  # one chunk per job: the rounds queued meanwhile run between them
+            log.info("model swap done: every session on %s", engine.digest)
+            return meta.model
+        finally:
+            self._swap = None
 
     def get(self, name: str | None) -> Backend:
         name = name or self.settings.default_backend

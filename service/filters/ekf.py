@@ -151,6 +151,33 @@ class _KalmanStep:
         """Copy of the last ``P[k|k]`` (nx, nx) (NaN before the first step)."""
         return self._post[self.nx:].reshape(self.nx, self.nx).copy()
 
+    def state(self) -> dict:
+        """Everything the next steps depend on, as plain data (copies): the sample counter,
+        the prior ``x_hat[k|k-1]`` and ``P[k|k-1]``, and the last posterior. A filter given it
+        with :meth:`set_state` steps on bit for bit as this one would."""
+        return {"k": self.k, "x": self.x, "P": self.P, "post": self._post.copy()}
+
+    def set_state(self, state: dict) -> None:
+        """Continue from :meth:`state` of a filter of the same kind and parameters;
+        ``ValueError`` (the filter unchanged) if it does not fit."""
+        n = self.nx
+        k = state["k"]
+        x = np.asarray(state["x"], dtype=np.float64)
+        P = np.asarray(state["P"], dtype=np.float64)
+        post = np.asarray(state["post"], dtype=np.float64)
+        if not (isinstance(k, int | np.integer) and k >= 0 and x.shape == (n,)
+                and P.shape == (n, n) and post.shape == self._post.shape
+                and np.isfinite(x).all() and np.isfinite(P).all()):
+            raise ValueError(f"{self.name}: a state of shapes x {x.shape}, P {P.shape}, post "
+                             f"{post.shape} (k={k}) does not fit this filter (nx={n})")
+        self.k = int(k)
+        np.copyto(self._x, x)
+        np.copyto(self._P, P)
+        np.copyto(self._post, post)
+        self._out.fill(np.nan)
+        if self.engine == "filterpy":
+            self._kf.x, self._kf.P = x.reshape(-1, 1).copy(), P.copy()
+
     def step(self, u, y) -> Estimate:
         """Feed ``u[k]`` (nu,) and ``y[k]`` (ny,); return ``x_hat[k|k]`` and its std.
 

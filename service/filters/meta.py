@@ -35,6 +35,7 @@ The engine is not thread-safe: call it from one thread.
 
 from __future__ import annotations
 
+import hashlib
 import heapq
 import json
 import os
@@ -56,6 +57,15 @@ def freeze(model: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
     keep = [name for name in ("step", "step_one", "prefill", "extend", "new_cache",
                               "cache_layout") if hasattr(model, name)]
     return torch.jit.freeze(model, preserved_attrs=keep)
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """``sha256:<hex>`` of a file's bytes: which model answers, in /readyz and snapshots."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
 
 
 class CapacityError(RuntimeError):
@@ -113,6 +123,7 @@ class MetaFilterEngine:
         self._lone = torch.jit.optimize_for_inference(freeze(model), other_methods=lone)
         self.meta: dict = json.loads(extra["meta.json"])
         self.model_path = str(model_path)
+        self.digest = file_digest(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
         self.n_x: int = int(self.meta["config"]["n_x"])
         self.anchor: int = int(self.meta["config"].get("anchor", 0))
@@ -230,6 +241,74 @@ class MetaFilterEngine:
             s.prefix[:min(n, self.anchor)] = w[i, :self.anchor]
             s.n_seen, s.pos, s.gapped = n, window.shape[1], gapped
         return [Estimate(k=n - 1, x_hat=mean[i], x_std=std[i]) for i in range(B)]
+
+    # --- a stream's state as plain data (snapshots; model swaps) --------------------------
+    def state_of(self, s: MetaStream) -> dict:
+        """What :meth:`restore_states` needs to bring a fresh stream (of this engine or of
+        another with the same window scheme) to exactly where ``s`` is: the raw samples of
+        its window (its kept prefix and its latest ``min(n_seen, n_ctx)`` samples) and the
+        scheme's counters. Never the KV cache: it is rebuilt from the window by the model
+        that serves it. Copies, so ``s`` may step on."""
+        return {"n_ctx": self.n_ctx, "anchor": self.anchor, "n_seen": s.n_seen, "pos": s.pos,
+                "gapped": s.gapped, "prefix": s.prefix[:min(s.n_seen, self.anchor)].copy(),
+                "recent": s.recent(min(s.n_seen, self.n_ctx))}
+
+    def check_state(self, state: dict) -> None:
+        """``ValueError`` saying why ``state`` cannot continue on this engine."""
+        if (state["n_ctx"], state["anchor"]) != (self.n_ctx, self.anchor):
+            raise ValueError(f"the window scheme differs: the state's n_ctx {state['n_ctx']}, "
+                             f"anchor {state['anchor']}; this model's {self.n_ctx}, "
+                             f"{self.anchor}")
+        n, pos, gapped = int(state["n_seen"]), int(state["pos"]), bool(state["gapped"])
+        recent, prefix = np.asarray(state["recent"]), np.asarray(state["prefix"])
+        ok = (n >= 0 and recent.shape == (min(n, self.n_ctx), 3)
+              and prefix.shape == (min(n, self.anchor), 3)
+              and gapped == (n > self.n_ctx and self.anchor > 0)
+              and pos == (self.anchor if gapped else 0) + self.latest_in_window(n)
+              and np.isfinite(recent).all() and np.isfinite(prefix).all())
+        if not ok:
+            raise ValueError(f"inconsistent meta-filter state (n_seen {n}, pos {pos}, gapped "
+                             f"{gapped}, {len(recent)} recent samples)")
+
+    def window_of(self, state: dict) -> np.ndarray:
+        """The raw samples (pos, 3) whose keys and values the cache holds for ``state``."""
+        pos, recent = int(state["pos"]), np.asarray(state["recent"], dtype=np.float64)
+        if state["gapped"]:
+            return np.concatenate([state["prefix"], recent[len(recent) - (pos - self.anchor):]])
+        return recent[len(recent) - pos:]
+
+    def restore_states(self, streams: list[MetaStream], states: list[dict],
+                       chunk: int = 64) -> None:
+        """Bring fresh, open streams to the given states (:meth:`state_of`), rebuilding
+        their caches from their windows in batched ``prefill`` calls (streams whose windows
+        have the same length and gap share a call). Raises ``ValueError`` before changing
+        anything if a state does not fit this engine."""
+        if len(streams) != len(states):
+            raise ValueError("one state per stream")
+        for s, st in zip(streams, states, strict=True):
+            if not s.open or s.n_seen:
+                raise ValueError("restore_states takes fresh, open streams")
+            self.check_state(st)
+        groups: dict[tuple[int, bool], list[int]] = {}
+        for i, st in enumerate(states):
+            if st["n_seen"]:
+                groups.setdefault((int(st["pos"]), bool(st["gapped"])), []).append(i)
+        with torch.inference_mode():
+            for (_, gapped), members in groups.items():
+                for c in range(0, len(members), chunk):
+                    rows = members[c:c + chunk]
+                    w = torch.from_numpy(np.stack([self.window_of(states[i]) for i in rows]))
+                    slots = torch.tensor([streams[i].slot for i in rows])
+                    if gapped:
+                        gap_at = torch.full((len(rows),), self.anchor, dtype=torch.long)
+                        self.model.prefill(w.float(), self.cache, slots, gap_at)
+                    else:
+                        self.model.prefill(w.float(), self.cache, slots)
+        for s, st in zip(streams, states, strict=True):
+            n, recent = int(st["n_seen"]), np.asarray(st["recent"], dtype=np.float64)
+            s.history[np.arange(n - len(recent), n) % self.n_ctx] = recent
+            s.prefix[:len(st["prefix"])] = st["prefix"]
+            s.n_seen, s.pos, s.gapped = n, int(st["pos"]), bool(st["gapped"])
 
     def step_many(self, streams: list[MetaStream], u: np.ndarray, y: np.ndarray) -> list:
         """Advance each stream by one sample in one batched call.
