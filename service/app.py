@@ -2,12 +2,14 @@
 
 Startup, in order: settings (``EVAP_*`` environment variables), access (the keys file and
 the Zenoh users file: a malformed one stops the start, naming its file and line; SIGHUP
-re-reads the keys), metrics,
-backends (EKFs,
-and the meta-filter model if the file loads), the session store and its micro-batchers,
+re-reads the keys), metrics, backends (EKFs, and the meta-filter model if the file loads), the
+state store (``EVAP_STATE``: opened and read back; a file that cannot be, stops the start), the
+session store and its micro-batchers,
 the Zenoh bridge and the event hub (the store's estimate listeners: each estimate fans out
-once, to Zenoh and to the ``/sessions/{id}/events`` readers), the idle-eviction task. Shutdown
-closes them in reverse order.
+once, to Zenoh and to the ``/sessions/{id}/events`` readers), the idle-eviction task, the
+restore of the stored sessions (in the background: /readyz says when it is done) and the
+periodic snapshots. Shutdown: the drain (:mod:`service.lifecycle`; already done after
+SIGTERM), the final snapshot, then the rest in reverse order.
 """
 
 from __future__ import annotations
@@ -16,8 +18,7 @@ import asyncio
 import contextlib
 import copy
 import logging
-import signal
-import threading
+import time
 from collections.abc import AsyncIterator
 
 from fastapi import FastAPI, Request
@@ -25,15 +26,18 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from service.access import Access, KeysFileError
-from service.backends import Backends
+from service.backends import Backends, ModelRejectedError
 from service.events import EventHub
 from service.fastpath import SamplesFastPath
 from service.http_errors import install_handlers
+from service.lifecycle import Lifecycle
 from service.metrics import Metrics
-from service.routers import dashboard, events, health, sessions
+from service.routers import admin, dashboard, events, health, sessions
 from service.routers.deps import ReaderDep
 from service.sessions import SessionStore
 from service.settings import Settings, otel_from_env
+from service.state.snapshotter import Snapshotter
+from service.state.store import StateFileError, open_store
 from service.zenoh.access import UsersFileError, read_users
 from service.zenoh_bridge import ZenohBridge
 
@@ -44,6 +48,55 @@ async def _evict_forever(store: SessionStore, period_s: float) -> None:
     while True:
         await asyncio.sleep(period_s)
         store.evict_idle()
+
+
+async def _open_state(s: Settings, store: SessionStore, metrics: Metrics):
+    """The snapshotter and what the state store held (None, None with ``EVAP_STATE=off``);
+    :class:`StateFileError` (logged, the start stops) if it cannot be opened or restored."""
+    try:
+        state = open_store(s.state, s.state_reset)
+        if state is None:
+            log.warning("EVAP_STATE=off: sessions do not survive a restart")
+            return None, None
+        snapshotter = Snapshotter(state, store, metrics, s.snapshot_s)
+        opened = await snapshotter.open()
+        problems = store.check_records(opened.records)
+        if problems:
+            raise StateFileError(
+                f"state file {state.description}: {len(problems)} stored sessions cannot be "
+                f"restored by this service ({'; '.join(problems[:3])}). The service did not "
+                "start and the file is untouched: start it with the model and settings they "
+                "were saved with, move the file aside, or run with EVAP_STATE=off")
+    except StateFileError as exc:
+        log.error("%s", exc)
+        raise
+    log.info("state %s: %d sessions to restore (%s)", state.description, len(opened.records),
+             "clean stop" if opened.clean else "the last process did not stop cleanly")
+    return snapshotter, opened
+
+
+async def _restore(store: SessionStore, snapshotter: Snapshotter, opened, metrics) -> None:
+    t0 = time.monotonic()
+    await store.restore(opened.records, opened.clean)
+    snapshotter.mark_saved([s for s in store.values() if s.restored and not s.version])
+    p = store.restore_progress
+    metrics.restored.labels(clean=str(opened.clean).lower()).inc(p["restored"])
+    log.info("restored %d sessions in %.3f s (%d unavailable, %d failed)", p["restored"],
+             time.monotonic() - t0, p["unavailable"], p["failed"])
+
+
+async def _swap_on_hup(backends: Backends, settings: Settings, metrics: Metrics) -> None:
+    """SIGHUP: re-read EVAP_MODEL's file; swap to it if it changed and passes the checks."""
+    try:
+        model = await backends.swap_model(settings.model)
+    except ModelRejectedError as exc:
+        metrics.model_swaps.labels(outcome="refused").inc()
+        log.error("SIGHUP: model not swapped: %s", exc.detail)
+    except Exception as exc:
+        log.error("SIGHUP: model not swapped: %s", getattr(exc, "detail", exc))
+    else:
+        metrics.model_swaps.labels(outcome="swapped").inc()
+        log.info("SIGHUP: model swapped to %s", model["digest"])
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -61,30 +114,45 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.error("cannot start: %s", exc)
             raise SystemExit(f"cannot start: {exc}") from None
         app.state.access = access
-        hup = _reload_on_sighup(loop, access)
         metrics = Metrics()
         backends = Backends(s, metrics)
         await backends.start(loop)
         bridge = ZenohBridge(s, metrics) if s.zenoh else None
         hub = EventHub(s, metrics)
         store = SessionStore(s, backends, metrics)
+        snapshotter, opened = await _open_state(s, store, metrics)
         if bridge is not None:
             store.estimate_listeners.append(bridge.publish_estimate)
         store.estimate_listeners.append(hub.publish)
         store.close_listeners.append(hub.session_closed)
         hub.end_on_exit_signals(loop)
+        lifecycle = Lifecycle(s, store, bridge)
+        lifecycle.install_signals(loop)  # after the hub's: the drain runs before streams end
+        if access.path is not None:  # SIGHUP re-reads the keys file: a revoked key stops now
+            lifecycle.on_hup(access.reload)
+        lifecycle.on_hup(lambda: _swap_on_hup(backends, s, metrics))
         store.start()
+        restoring = None
+        if snapshotter is not None:
+            restoring = loop.create_task(_restore(store, snapshotter, opened, metrics))
+            snapshotter.start()
         if bridge is not None:
             await bridge.start(store)
         evictor = loop.create_task(_evict_forever(store, min(1.0, s.idle_timeout_s / 4)))
         app.state.settings, app.state.metrics, app.state.backends = s, metrics, backends
         app.state.store, app.state.bridge, app.state.events = store, bridge, hub
+        app.state.lifecycle, app.state.snapshotter = lifecycle, snapshotter
         try:
             yield
         finally:
-            if hup:
-                loop.remove_signal_handler(signal.SIGHUP)
+            lifecycle.uninstall_signals(loop)
             evictor.cancel()
+            drained = await lifecycle.drain()  # done already after SIGTERM
+            if restoring is not None and not restoring.done():
+                restoring.cancel()  # the sessions not restored yet keep their records
+                await asyncio.gather(restoring, return_exceptions=True)
+            if snapshotter is not None:
+                await snapshotter.close(clean=drained)
             hub.end_all()
             if bridge is not None:
                 await bridge.close()
@@ -106,18 +174,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(sessions.router)
     app.include_router(health.router)
     app.include_router(events.router)
+    app.include_router(admin.router)
     dashboard.install(app)
     _install_docs(app)
     return app
-
-
-def _reload_on_sighup(loop: asyncio.AbstractEventLoop, access: Access) -> bool:
-    """SIGHUP re-reads the keys file (a revoked key stops working without a restart). Only
-    from the main thread, where signal handlers live (an app in a test thread: no)."""
-    if access.path is None or threading.current_thread() is not threading.main_thread():
-        return False
-    loop.add_signal_handler(signal.SIGHUP, access.reload)
-    return True
 
 
 def _keys_optional(document: dict) -> dict:

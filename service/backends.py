@@ -124,6 +124,10 @@ class Backend:
     def restore(self, p: np.ndarray | None, state: dict) -> Any:  # worker thread
         raise NotImplementedError
 
+    def check_state(self, state: dict) -> None:
+        """``ValueError`` if ``state`` (:meth:`snapshot` of a stored session) cannot be
+        restored here; cheap, on the event loop, before a start restores anything."""
+
     def model_of(self, f: Any) -> dict | None:
         """The model that answers for filter ``f`` (None: the backend has no model file)."""
         return None
@@ -172,6 +176,13 @@ class EKFBackend(Backend):
 
     def snapshot(self, f):
         return f.state()
+
+    def check_state(self, state):
+        nx = 2 if self.name == "ekf" else 3
+        x, P, post = (np.asarray(state[key]) for key in ("x", "P", "post"))
+        if not (int(state["k"]) >= 0 and x.shape == (nx,) and P.shape == (nx, nx)
+                and post.shape == (nx + nx * nx,)):
+            raise ValueError(f"a {self.name} state of shapes x {x.shape}, P {P.shape}")
 
     def restore(self, p, state):
         f = self._cls(p)
@@ -241,6 +252,10 @@ class MetaBackend(Backend):
     @property
     def model(self) -> dict:
         return model_identity(self.engine)
+
+    @property
+    def n_sessions(self) -> int:
+        return len(self._handles)
 
     # --- model swap ----------------------------------------------------------------------
     def prepare(self, path: Path):  # a thread of its own: loading must not stop the rounds
@@ -327,6 +342,9 @@ class MetaBackend(Backend):
     def snapshot(self, h):
         engine, stream = h.current
         return engine.state_of(stream)
+
+    def check_state(self, state):
+        self.engine.check_state(state)
 
     def restore_many(self, params, states):
         out: list = [None] * len(states)
@@ -453,6 +471,9 @@ class Backends:
         if name == "meta_filter":
             raise ModelNotLoadedError(f"backend 'meta_filter' is unavailable: {self.model_error}")
         raise UnknownBackendError(f"unknown backend {name!r}; known: {', '.join(BACKEND_NAMES)}")
+
+    def find(self, name: str) -> Backend | None:
+        return self._by_name.get(name)
 
     def all(self) -> list[Backend]:
         return list(self._by_name.values())

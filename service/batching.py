@@ -244,6 +244,7 @@ class MicroBatcher:
         self._wake = asyncio.Event()
         self._task: asyncio.Task | None = None
         self._inflight: list = []  # the lanes of the round in the worker thread now
+        self._after: list[Callable[[], None]] = []  # to call once the round is applied
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name=self.backend.name)
@@ -255,6 +256,8 @@ class MicroBatcher:
         for _, _, samples in self._inflight:  # their results will never be applied
             for job, _ in samples:
                 job.fail(ShuttingDownError("the service shut down"))
+        self._inflight = []
+        self._after = []  # never called: a round's filters may have stepped unapplied
 
     def notify(self, session: Queued) -> None:
         """``session`` may have queued samples: schedule it (no-op until its filter is open)."""
@@ -267,6 +270,27 @@ class MicroBatcher:
 
     def discard(self, session: Queued) -> None:
         self._ready.pop(session, None)
+
+    @property
+    def idle(self) -> bool:
+        """No session scheduled and no round in flight."""
+        return not self._ready and not self._inflight
+
+    def after_round(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` on the event loop at once if no round is in flight, else right after
+        the round's results are applied (no session of this backend in a round then)."""
+        if not self._inflight:
+            fn()
+        else:
+            self._after.append(fn)
+
+    def _run_after(self) -> None:
+        fns, self._after = self._after, []
+        for fn in fns:
+            try:
+                fn()
+            except Exception:
+                log.exception("after-round callback %r failed", fn)
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -293,6 +317,8 @@ class MicroBatcher:
                     results = [[(job, n, exc) for job, n in samples] for _, _, samples in lanes]
                 self._inflight = []
                 self._apply(lanes, results)
+                if self._after:
+                    self._run_after()
 
     def _take(self) -> list[Lane]:
         sessions = list(itertools.islice(self._ready, self.backend.max_batch))

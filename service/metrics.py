@@ -47,5 +47,20 @@ class Metrics:
             "evap_events_dropped", "server-sent events dropped: a reader's queue was full",
             registry=r)
 
+        self.snapshot_failures = Counter(
+            "evap_snapshot_failures", "snapshot writes that failed (retried next period)",
+            registry=r)
+        self.snapshot_sessions = Counter("evap_snapshot_sessions", "session records written",
+                                         registry=r)
+        self.snapshot_seconds = Histogram(
+            "evap_snapshot_seconds", "one snapshot round, copy and write [s]",
+            buckets=(1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0), registry=r)
+        self.snapshot_copy_seconds = Histogram(
+            "evap_snapshot_copy_seconds", "the event loop's share of a snapshot round [s]",
+            buckets=(1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0), registry=r)
+        self.restored = Counter("evap_sessions_restored", "sessions restored from the state "
+                                "store at start", ["clean"], registry=r)
+        self.model_swaps = Counter("evap_model_swaps", "model swaps", ["outcome"], registry=r)
+
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -74,6 +74,20 @@ class InputSupportOut(BaseModel):
     source: str = Field(description="'model' (its meta.json) or 'default' (u_s +/- 20)")
 
 
+class ModelOut(BaseModel):
+    digest: str = Field(description="sha256 of the model file")
+    path: str
+    training: dict = Field(description="a summary of its meta.json's training record")
+
+
+class RestoredOut(BaseModel):
+    at_k: int
+    snapshot_at: float = Field(description="Unix time [s] the state was snapshotted")
+    restored_at: float = Field(description="Unix time [s] it was restored")
+    clean: bool = Field(description="the previous process stopped cleanly (nothing lost); "
+                                    "false: samples after at_k were lost (see evap/<id>/error)")
+
+
 class SessionInfo(SessionOut):
     created_at: float = Field(description="Unix time [s]")
     last_seen_at: float = Field(description="Unix time [s] of creation or the last sample")
@@ -83,6 +97,10 @@ class SessionInfo(SessionOut):
         None, description="meta_filter: the input range the model was trained on")
     n_outside_support: int | None = Field(
         None, description="meta_filter: samples applied whose input lay outside that range")
+    model: ModelOut | None = Field(None, description="meta_filter: the model answering it")
+    restored_at_k: int | None = Field(
+        None, description="restored from a snapshot at start: the k it was restored at")
+    restored: RestoredOut | None = Field(None, description="how it was restored, if it was")
 
 
 class SessionList(BaseModel):

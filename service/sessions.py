@@ -51,6 +51,7 @@ from service.errors import (
 from service.filters.base import Estimate
 from service.metrics import Metrics
 from service.settings import Settings
+from service.state.record import SessionRecord
 
 log = logging.getLogger("evap.sessions")
 
@@ -86,6 +87,15 @@ class Ring:
     def last(self) -> np.ndarray:
         """The newest row (8,) (a view); only when ``len(self) > 0``."""
         return self._a[(self._count - 1) % len(self._a)]
+
+    @classmethod
+    def from_array(cls, n: int, rows: np.ndarray) -> Ring:
+        """A ring of length n holding ``rows`` (m, 8), oldest first (its latest n if m > n)."""
+        ring = cls(n)
+        rows = rows[-n:]
+        ring._a[:len(rows)] = rows
+        ring._count = len(rows)
+        return ring
 
 
 class RateMeter:
@@ -162,6 +172,20 @@ class Session:
     def closed_error(self) -> EvapError:
         return UnknownSessionError(f"session {self.id!r} was {self.closed}")
 
+    def record(self, now: float) -> SessionRecord:
+        """Event loop, while no round holds the session: its state as plain data (copies of
+        what changes; estimates are never changed once made)."""
+        model = self.backend.model_of(self.filter)
+        last = None if self.last is None else {
+            "k": self.last.k, "x_hat": self.last.x_hat, "x_std": self.last.x_std,
+            "in_support": self.last.in_support}
+        return SessionRecord(
+            session_id=self.id, backend=self.backend.name, k=self.k, params=self.params,
+            created_at=self.created_at, last_seen_at=self.last_seen_at,
+            n_outside_support=self.n_outside_support, last=last, ring=self.window.array(),
+            filter=self.backend.snapshot(self.filter), snapshot_at=now,
+            model_digest=None if model is None else model["digest"])
+
     def describe(self) -> dict:
         out = {"session_id": self.id, "backend": self.backend.name,
                "params": self.backend.params_dict(self.params), "k": self.k}
@@ -195,6 +219,15 @@ class Session:
         return out
 
 
+class DrainingError(ShuttingDownError):
+    """The service is draining (SIGTERM): no new samples or sessions; come back after
+    ``Retry-After`` seconds (here, or at another replica)."""
+
+    def __init__(self, detail: str, retry_after_s: int):
+        super().__init__(detail)
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
 def estimate_dict(est: Estimate) -> dict:
     """An estimate as the REST API answers it; ``in_support`` only where the backend says."""
     out = {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
@@ -226,9 +259,14 @@ class SessionStore:
         self.batchers = {b.name: MicroBatcher(b, metrics, self._estimated)
                          for b in backends.all()}
         self._closing = False
+        self._retry_after: int | None = None  # set while draining
+        self.restore_progress = {"total": 0, "restored": 0, "unavailable": 0, "failed": 0}
 
     def __len__(self) -> int:
         return len(self._sessions)
+
+    def values(self) -> list[Session]:
+        return list(self._sessions.values())
 
     def ids(self, scope: str | None = None) -> list[str]:
         return [sid for sid in self._sessions if in_scope(sid, scope)]
@@ -352,6 +390,127 @@ class SessionStore:
         # which measured 1.3-1.5x the EKF's throughput of stepping each request at once.
         self.batchers[s.backend.name].notify(s)
         return job
+
+    # --- restore (start) ----------------------------------------------------------------
+    def check_records(self, records: list[SessionRecord]) -> list[str]:
+        """Why records cannot be restored here (empty: all can). Records of a backend that is
+        not running (the meta-filter without its model) are not a problem: they wait in the
+        store (see :meth:`restore`)."""
+        problems = []
+        if len(records) > self.settings.max_sessions:
+            problems.append(f"{len(records)} sessions, more than EVAP_MAX_SESSIONS="
+                            f"{self.settings.max_sessions}")
+        for rec in records:
+            b = self.backends.find(rec.backend)
+            if b is None:
+                continue
+            try:
+                b.check_params(b.params_dict(rec.params))
+                b.check_state(rec.filter)
+            except (EvapError, ValueError, KeyError, TypeError) as exc:
+                problems.append(f"session {rec.session_id!r} ({rec.backend}): "
+                                f"{getattr(exc, 'detail', exc)}")
+        return problems
+
+    async def restore(self, records: list[SessionRecord], clean: bool,
+                      chunk: int = 64) -> None:
+        """Bring the sessions of ``records`` back: all registered at once (samples that
+        arrive meanwhile queue behind the restored state, in order; no id is re-created),
+        then their filters restored in the backends' worker threads, ``chunk`` at a time.
+        ``restore_progress`` counts them for /readyz. ``clean``: the previous process
+        stopped cleanly; otherwise each session announces, once, that it was restored."""
+        loop = asyncio.get_running_loop()
+        p = self.restore_progress
+        p.update(total=len(records), restored=0, unavailable=0, failed=0)
+        todo: dict[str, list[tuple[Session, SessionRecord]]] = {}
+        for rec in records:
+            b = self.backends.find(rec.backend)
+            if b is None:  # kept in the store, untouched, for a start with that backend
+                p["unavailable"] += 1
+                log.warning("session %r not restored: backend %s is unavailable", rec.session_id,
+                            rec.backend)
+                continue
+            s = Session(rec.session_id, b, rec.params,
+                        Ring.from_array(b.n_ctx or DEFAULT_WINDOW, rec.ring),
+                        created_at=rec.created_at, last_seen_at=rec.last_seen_at, k=rec.k,
+                        n_outside_support=rec.n_outside_support)
+            if rec.last is not None:
+                s.last = Estimate(int(rec.last["k"]), rec.last["x_hat"], rec.last["x_std"],
+                                  rec.last["in_support"])
+            s.restored = {"at_k": rec.k, "snapshot_at": rec.snapshot_at,
+                          "restored_at": time.time(), "clean": clean}
+            s.notice_due = not clean
+            s.open_task = loop.create_future()
+            self._sessions[s.id] = s
+            self.metrics.sessions.labels(backend=b.name).inc()
+            todo.setdefault(b.name, []).append((s, rec))
+        for name, pairs in todo.items():
+            b = self.backends.get(name)
+            for c in range(0, len(pairs), chunk):
+                part = pairs[c:c + chunk]
+                filters = await loop.run_in_executor(
+                    b.executor, b.restore_many, [rec.params for _, rec in part],
+                    [rec.filter for _, rec in part])
+                for (s, _), f in zip(part, filters, strict=True):
+                    self._restored(s, f)
+
+    def _restored(self, s: Session, f) -> None:
+        p = self.restore_progress
+        s.open_task.set_result(None)
+        if isinstance(f, BaseException):
+            # Not removed through _remove: its record stays in the store, untouched.
+            p["failed"] += 1
+            log.error("session %r not restored: %s", s.id, f)
+            if self._sessions.get(s.id) is s:
+                del self._sessions[s.id]
+                self.metrics.sessions.labels(backend=s.backend.name).dec()
+            s.closed = f"not restored: {f}"
+            s.queue.fail_all(InternalError(f"session {s.id!r} could not be restored: {f}"))
+            return
+        p["restored"] += 1
+        if s.closed:  # deleted while it was being restored
+            s.backend.executor.submit(s.backend.close, f)
+            return
+        s.filter = f
+        self.batchers[s.backend.name].notify(s)
+
+    @property
+    def restoring(self) -> int:
+        """Sessions still to be restored."""
+        p = self.restore_progress
+        return p["total"] - p["restored"] - p["unavailable"] - p["failed"]
+
+    # --- drain (stop) ------------------------------------------------------------------
+    @property
+    def closing(self) -> bool:
+        return self._closing
+
+    def stop_intake(self, retry_after_s: int) -> None:
+        """From now on :meth:`check_intake` refuses: REST sample posts and session creation
+        answer 503 with ``Retry-After`` (what is queued is still applied)."""
+        self._retry_after = max(1, int(retry_after_s))
+
+    def check_intake(self) -> None:
+        """The one check of every intake path that a drain closes (the REST routes and the
+        ASGI fast path call it): raises :class:`DrainingError` while draining."""
+        if self._retry_after is not None:
+            raise DrainingError("the service is draining before it stops: samples and new "
+                                f"sessions are refused; retry in {self._retry_after} s",
+                                self._retry_after)
+
+    def idle(self) -> bool:
+        """No sample queued or in a round, on any session (every answer committed)."""
+        return all(s.queue.idle for s in self._sessions.values()) and \
+            all(b.idle for b in self.batchers.values())
+
+    async def quiesce(self, timeout_s: float) -> bool:
+        """Wait until :meth:`idle` (True) or ``timeout_s`` passed (False)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.idle():
+            if time.monotonic() >= deadline:
+                return False
+            await asyncio.sleep(0.005)
+        return True
 
     # --- deletion and eviction ----------------------------------------------------------
     def delete(self, sid: str, scope: str | None = None) -> None:

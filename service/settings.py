@@ -95,6 +95,17 @@ class Settings(BaseSettings):
     events_queue: int = Field(
         1024, ge=1, description="/sessions/{id}/events: events queued per reader at most")
     max_event_readers: int = Field(256, ge=1, description="open event streams at most")
+    state: str = Field(
+        "sqlite:///evap-state.sqlite", description="where sessions outlive the process: "
+        "sqlite:///PATH (a file, relative to the working directory; sqlite:////abs/path) or off")
+    snapshot_s: float = Field(2.0, gt=0, description="snapshot the changed sessions this often [s]")
+    drain_s: float = Field(
+        10.0, gt=0, description="SIGTERM: stop intake, apply and publish what is queued, "
+        "snapshot and exit within this long [s]")
+    state_reset: bool = Field(
+        False, description="a state file that cannot be read (damaged, newer schema) is moved "
+        "aside (renamed) and the service starts without its sessions; unset, such a file stops "
+        "the start")
 
     @field_validator("zenoh_mode", "kv_cache", mode="before")
     @classmethod

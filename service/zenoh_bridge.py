@@ -27,6 +27,7 @@ import contextlib
 import functools
 import json
 import logging
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -96,6 +97,14 @@ def parse_payload(data: bytes) -> tuple[np.ndarray, np.ndarray]:
     return np.array([s.u for s in samples]), np.array([s.y for s in samples])
 
 
+def restored_detail(s: Session) -> str:
+    r = s.restored
+    when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(r["snapshot_at"]))
+    return (f"the service stopped without a final snapshot; this session was restored as of "
+            f"k={r['at_k']} (its snapshot of {when}): samples sent after k={r['at_k']} and "
+            "before the restart were lost; resend them")
+
+
 class ZenohBridge:
     """One Zenoh session of the service: the subscriber, the publisher thread."""
 
@@ -134,6 +143,22 @@ class ZenohBridge:
                  self.settings.zenoh_mode, self.settings.listen_endpoints,
                  self.settings.connect_endpoints, self.settings.zenoh_multicast,
                  self.settings.zenoh_users or "none (no authentication, no access control)")
+
+    async def stop_intake(self) -> None:
+        """Drain: undeclare the sample subscriber (no new messages), then hand what the inbox
+        holds to the store (those samples are applied like the rest of the queue)."""
+        if self._sub is not None:
+            sub, self._sub = self._sub, None
+            await asyncio.to_thread(sub.undeclare)
+        while self._inbox:
+            self._drain()
+            await asyncio.sleep(0)
+
+    async def flush(self, timeout_s: float) -> bool:
+        """Wait until every queued publication has left (``timeout_s`` at most)."""
+        if self.publications is None:
+            return True
+        return await asyncio.to_thread(self.publications.flush, timeout_s)
 
     async def close(self) -> None:
         """Undeclare the subscriber, flush the publisher thread, close the session."""
@@ -205,6 +230,10 @@ class ZenohBridge:
         """Event loop: queue ``est`` of ``s`` for ``evap/<id>/x_hat``; once the loop has
         finished what it is doing (a round's estimates), lend the publisher thread its time."""
         if self.publications is not None and self.session is not None:
+            if s.notice_due:  # restored after a crash: say so once, before its next estimate
+                s.notice_due = False
+                self.publications.error(s.id, s, "restored", restored_detail(s),
+                                        k=s.restored["at_k"])
             self.publications.estimate(s, est)
             if not self._lend_due:
                 self._lend_due = True

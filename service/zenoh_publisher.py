@@ -129,8 +129,9 @@ class Publications:
     def estimate(self, s: Session, est: Estimate) -> None:
         self._enqueue(f"evap/{s.id}/x_hat", s, (s.id, est, s.backend.name), "x_hat", est.k)
 
-    def error(self, sid: str, owner: Session | None, kind: str, detail: str) -> None:
-        body = json.dumps({"session_id": sid, "error": kind, "detail": detail})
+    def error(self, sid: str, owner: Session | None, kind: str, detail: str,
+              **extra) -> None:
+        body = json.dumps({"session_id": sid, "error": kind, "detail": detail, **extra})
         self._enqueue(f"evap/{sid}/error", owner, body, "error", None)
 
     def lost(self, sid: str, reason: str, k: int | None = None) -> None:
@@ -168,6 +169,18 @@ class Publications:
             self._wake.set()
         if not self._emptied.wait(max_s):
             self._congested = True  # put is blocking: no more waiting until it caught up
+
+    def flush(self, timeout_s: float) -> bool:
+        """Blocking (a thread's job): wait until everything queued has been handed to Zenoh,
+        ``timeout_s`` at most; True if it was."""
+        deadline = time.monotonic() + timeout_s
+        while self._queue:
+            self._emptied.clear()
+            if self._sleeping:
+                self._wake.set()
+            if not self._emptied.wait(max(0.0, deadline - time.monotonic())):
+                return not self._queue
+        return True
 
     # --- publisher thread -------------------------------------------------------------------
     def _run(self) -> None:

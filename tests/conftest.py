@@ -22,6 +22,9 @@ import torch
 from benchmarks.harness import free_port, wait_for  # noqa: F401 (tests import them from here)
 
 ROOT = Path(__file__).resolve().parent.parent
+# Apps built in the test process keep no state file in the working directory; servers get a
+# temporary one each (start_server) unless a test names its own.
+os.environ.setdefault("EVAP_STATE", "off")
 MISSING_MODEL = "/nonexistent/meta_filter.pt"  # EKF-only servers start fast without a model
 # A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
 # key|value, head, d_head), gathered at every step) and before the bfloat16 cache: such files
@@ -56,7 +59,8 @@ def start_server(log_dir: Path, **env: str) -> Server:
     Zenoh listens on its own free loopback port unless ``EVAP_ZENOH=off``. Waits for /healthz.
     """
     port = free_port()
-    full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf", **env}
+    full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf",
+            "EVAP_STATE": f"sqlite:///{log_dir / f'state-{port}.sqlite'}", **env}
     zenoh_endpoint = None
     if full.get("EVAP_ZENOH", "on") != "off":
         zenoh_endpoint = full.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")

@@ -4,7 +4,7 @@ The providers are ``async``: FastAPI runs a plain ``def`` dependency in a worker
 one thread hop per request for a mere attribute lookup.
 
 Access (SPEC 7): every route outside :data:`OPEN_PATHS` takes one of :data:`ReaderDep`,
-:data:`WriterDep`, :data:`KeyReaderDep` or :data:`MetricsReaderDep` (a test walks
+:data:`WriterDep`, :data:`KeyReaderDep`, :data:`MetricsReaderDep` or :data:`AdminDep` (a test walks
 ``app.routes`` for it). Each runs :func:`service.access.authorize` on the request's ASGI
 scope, the function the sample fast path runs too; the ``Security`` parameters only declare
 the schemes in the OpenAPI document (``bearer``; ``dashboard_cookie`` on reading routes).
@@ -80,7 +80,11 @@ async def metrics_access(request: Request, _k: _Bearer, _c: _Cookie) -> Principa
     return None if access.metrics_public else authorize(request.scope, access, Role.reader)
 
 
-AUTH_DEPENDENCIES = (read_access, write_access, key_access, metrics_access)
+async def admin_access(request: Request, _k: _Bearer) -> Principal:
+    return authorize(request.scope, request.app.state.access, Role.admin)
+
+
+AUTH_DEPENDENCIES = (read_access, write_access, key_access, metrics_access, admin_access)
 READ_ERRORS = (UnauthorizedError,)
 WRITE_ERRORS = (UnauthorizedError, ForbiddenError)
 
@@ -92,3 +96,4 @@ ReaderDep = Annotated[Principal, Depends(read_access)]
 WriterDep = Annotated[Principal, Depends(write_access)]
 KeyReaderDep = Annotated[Principal, Depends(key_access)]
 MetricsReaderDep = Annotated[Principal | None, Depends(metrics_access)]
+AdminDep = Annotated[Principal, Depends(admin_access)]

@@ -30,6 +30,21 @@ class ModelStatus(BaseModel):
     path: str
     error: str | None
     kv_cache: str  # the meta-filter's KV-cache dtype (EVAP_KV_CACHE)
+    digest: str | None = None  # sha256 of the file that answers new sessions
+    training: dict | None = None  # its meta.json's training summary
+    swapping: bool = False  # a model swap is moving sessions right now
+
+
+class StateStatus(BaseModel):
+    store: str  # EVAP_STATE (or "off")
+    restored: int  # sessions restored so far at start
+    remaining: int  # ... still to restore (ready only at 0)
+    unavailable: int  # stored sessions of a backend that is not running (kept in the store)
+    failed: int
+    clean_start: bool | None  # the previous process stopped cleanly
+    last_snapshot_at: float | None
+    last_error: str | None  # of the last snapshot write, if it failed
+    draining: bool
 
 
 class ZenohStatus(BaseModel):
@@ -44,6 +59,7 @@ class Readiness(BaseModel):
     zenoh: ZenohStatus
     backends: list[str]
     sessions: int | None = Field(description="open sessions (null when keys are configured)")
+    state: StateStatus
 
 
 _READINESS = {"model": Readiness}
@@ -63,12 +79,32 @@ async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
     zenoh = {"enabled": settings.zenoh, "up": bridge is not None and bridge.up,
              "error": None if bridge is None else bridge.error}
     model = {"loaded": backends.model_loaded, "path": str(settings.model),
-             "error": backends.model_error, "kv_cache": settings.kv_cache}
-    ready = backends.model_loaded and (not settings.zenoh or zenoh["up"])
+             "error": backends.model_error, "kv_cache": settings.kv_cache,
+             "swapping": backends.swapping}
+    if backends.model is not None:
+        model.update(path=backends.model["path"], digest=backends.model["digest"],
+                     training=backends.model["training"])
+    state = _state(request, store)
+    ready = backends.model_loaded and (not settings.zenoh or zenoh["up"]) \
+        and state["remaining"] == 0 and not state["draining"]
     body = {"ready": ready, "model": model, "zenoh": zenoh,
             "backends": [b.name for b in backends.all()],
-            "sessions": len(store) if request.app.state.access.keys is None else None}
+            "sessions": len(store) if request.app.state.access.keys is None else None,
+            "state": state}
     return JSONResponse(body, status_code=200 if ready else 503)
+
+
+def _state(request: Request, store) -> dict:
+    snap = request.app.state.snapshotter
+    p = store.restore_progress
+    lifecycle = request.app.state.lifecycle
+    return {"store": snap.store.description if snap is not None else "off",
+            "restored": p["restored"], "remaining": store.restoring,
+            "unavailable": p["unavailable"], "failed": p["failed"],
+            "clean_start": snap.clean_start if snap is not None else None,
+            "last_snapshot_at": snap.last_written_at if snap is not None else None,
+            "last_error": snap.last_error if snap is not None else None,
+            "draining": lifecycle.draining}
 
 
 @router.get("/metrics", response_class=PlainTextResponse, operation_id="metrics",

@@ -83,6 +83,7 @@ async def create_session(request: Request, store: StoreDep, who: WriterDep) -> J
     except ValidationError as exc:
         raise from_validation(exc.errors()) from None
     body = body or SessionCreate()
+    store.check_intake()
     s = await store.opened(store.create(body.backend, body.params, body.session_id,
                                         tenant=who.tenant))
     return JSONResponse(s.describe(), status_code=201)
@@ -145,6 +146,7 @@ async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
     The body is parsed and validated in one pass by pydantic-core (the hot path: FastAPI's
     own body machinery costs more than an EKF step).
     """
+    store.check_intake()
     try:
         body = _SAMPLES.validate_json(raw)
     except ValidationError as exc:

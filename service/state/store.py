@@ -1,0 +1,62 @@
+"""The state store interface, and the one place ``EVAP_STATE`` is turned into a store.
+
+A store keeps one record per session and a little about the file itself (its schema version,
+whether the last process that wrote it stopped cleanly). Every method blocks: callers run
+them in the state thread (:mod:`service.state.snapshotter`), never on the event loop. An
+implementation is one class: :class:`service.state.sqlite.SQLiteStore` today; a shared store
+for replicas (Redis, SPEC 9) implements the same four methods.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from service.state.record import SessionRecord
+
+
+class StateFileError(RuntimeError):
+    """The state cannot be opened or read back: the start stops with this message (it names
+    the file and what to do); nothing is discarded unless ``EVAP_STATE_RESET=1``."""
+
+
+@dataclass
+class Opened:
+    """What a store held when it was opened."""
+
+    records: list[SessionRecord]
+    clean: bool  # the last process that wrote it stopped cleanly (drained, snapshotted all)
+    closed_at: float | None  # when it did (Unix time)
+    moved_aside: Path | None = None  # EVAP_STATE_RESET=1 moved an unreadable file here
+    notes: list[str] = field(default_factory=list)
+
+
+class StateStore(Protocol):
+    description: str  # what to name in messages: the file, the URL
+
+    def open(self) -> Opened:
+        """Check the store (readable, a schema this service knows), read every record, and
+        mark it as in use (not clean) until :meth:`write` says ``clean=True``;
+        :class:`StateFileError` saying what is wrong and what to do."""
+        ...
+
+    def write(self, records: list[SessionRecord], deleted: list[str],
+              clean: bool = False) -> None:
+        """In one transaction: forget ``deleted``, then replace ``records``; with ``clean``
+        also record that the process stops cleanly now. Raises on failure (nothing written)."""
+        ...
+
+    def close(self) -> None: ...
+
+
+def open_store(url: str, reset: bool = False) -> StateStore | None:
+    """``EVAP_STATE`` -> a store: ``sqlite:///PATH`` (relative to the working directory;
+    ``sqlite:////abs/path`` absolute) or ``off`` (None)."""
+    if url.strip().lower() in ("off", "none", ""):
+        return None
+    if url.startswith("sqlite:///"):
+        from service.state.sqlite import SQLiteStore
+
+        return SQLiteStore(Path(url[len("sqlite:///"):]), reset=reset)
+    raise StateFileError(f"EVAP_STATE={url!r}: expected sqlite:///PATH or off")
