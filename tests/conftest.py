@@ -53,10 +53,11 @@ class Server:
         return self.proc.returncode
 
 
-def start_server(log_dir: Path, **env: str) -> Server:
+def start_server(log_dir: Path, wrap: list[str] | None = None, **env: str) -> Server:
     """``uvicorn service.app:app`` in a subprocess on a free port, with ``EVAP_*`` ``env``.
 
     Zenoh listens on its own free loopback port unless ``EVAP_ZENOH=off``. Waits for /healthz.
+    ``wrap``: a command the server's command line is appended to (e.g. ``unshare -m ...``).
     """
     port = free_port()
     full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf",
@@ -66,7 +67,7 @@ def start_server(log_dir: Path, **env: str) -> Server:
         zenoh_endpoint = full.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")
     log_path = log_dir / f"uvicorn-{port}.log"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
+        [*(wrap or []), sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
          "--port", str(port), "--log-level", "warning", "--no-access-log",
          "--timeout-graceful-shutdown", "5"],  # an open event stream must not hold shutdown
         cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **full},
