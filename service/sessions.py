@@ -184,7 +184,9 @@ class Session:
             created_at=self.created_at, last_seen_at=self.last_seen_at,
             n_outside_support=self.n_outside_support, last=last, ring=self.window.array(),
             filter=self.backend.snapshot(self.filter), snapshot_at=now,
-            model_digest=None if model is None else model["digest"])
+            model_digest=None if model is None else model["digest"],
+            # the owner, as service.access.tenancy reads it off the id (its first chunk)
+            tenant=self.id.partition(".")[0] if "." in self.id else None)
 
     def describe(self) -> dict:
         out = {"session_id": self.id, "backend": self.backend.name,
