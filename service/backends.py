@@ -263,7 +263,11 @@ class MetaBackend(Backend):
         its meta.json is valid, it keeps the running model's window scheme, a dry step is
         finite); :class:`ModelRejectedError` with the reason otherwise."""
         path = Path(path)
-        if not path.is_file():
+        try:
+            found = path.is_file()
+        except (OSError, ValueError) as exc:  # a name too long, a NUL byte, ...
+            raise ModelRejectedError(f"not a usable path: {exc}") from None
+        if not found:
             raise ModelRejectedError(f"no model file at {path}")
         try:
             engine = self._engine(path)

@@ -257,8 +257,12 @@ def test_every_route_and_method_refuses_a_missing_or_bad_key(server, acme):
         for case, lines in REFUSED:
             assert_unauthorized(raw(server, method, path, lines, kw),
                                 f"{method} {path} with {case}")
-        # a good key is served (the refusals above were the key's)
+        # a good key is served (the refusals above were the key's); an admin route refuses
+        # a writer's key as forbidden (403), a key all the same
         with acme.stream(method, path, **kw) as r:  # an event stream: its head only
+            if path.startswith("/admin/"):
+                assert r.status_code == 403 and r.json()["error"] == "forbidden", (method, path)
+                continue
             assert r.status_code < 400, (method, path, r.read() if r.status_code >= 400 else "")
     made = acme.get("/sessions").json()["sessions"]  # the walk's POST /sessions made one
     assert len(made) == 1 and made[0].startswith("acme.") and len(made[0]) == 5 + 32

@@ -36,6 +36,7 @@ OPERATION_IDS = {
     ("post", "/dashboard/login"): "dashboard_login",
     ("get", "/dashboard/api/sessions"): "session_page",
     ("get", "/dashboard/api/view"): "session_view",
+    ("post", "/admin/model"): "swap_model",
 }
 WRITES = {op for op, name in OPERATION_IDS.items()
           if name in ("create_session", "delete_session", "post_samples")}
