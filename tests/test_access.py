@@ -261,6 +261,7 @@ def test_every_route_and_method_refuses_a_missing_or_bad_key(server, acme):
         # a writer's key as forbidden (403), a key all the same
         with acme.stream(method, path, **kw) as r:  # an event stream: its head only
             if path.startswith("/admin/"):
+                r.read()
                 assert r.status_code == 403 and r.json()["error"] == "forbidden", (method, path)
                 continue
             assert r.status_code < 400, (method, path, r.read() if r.status_code >= 400 else "")
