@@ -22,6 +22,9 @@ import torch
 from benchmarks.harness import free_port, wait_for  # noqa: F401 (tests import them from here)
 
 ROOT = Path(__file__).resolve().parent.parent
+# Apps built in the test process keep no state file in the working directory; servers get a
+# temporary one each (start_server) unless a test names its own.
+os.environ.setdefault("EVAP_STATE", "off")
 MISSING_MODEL = "/nonexistent/meta_filter.pt"  # EKF-only servers start fast without a model
 # A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
 # key|value, head, d_head), gathered at every step) and before the bfloat16 cache: such files
@@ -50,19 +53,21 @@ class Server:
         return self.proc.returncode
 
 
-def start_server(log_dir: Path, **env: str) -> Server:
+def start_server(log_dir: Path, wrap: list[str] | None = None, **env: str) -> Server:
     """``uvicorn service.app:app`` in a subprocess on a free port, with ``EVAP_*`` ``env``.
 
     Zenoh listens on its own free loopback port unless ``EVAP_ZENOH=off``. Waits for /healthz.
+    ``wrap``: a command the server's command line is appended to (e.g. ``unshare -m ...``).
     """
     port = free_port()
-    full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf", **env}
+    full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf",
+            "EVAP_STATE": f"sqlite:///{log_dir / f'state-{port}.sqlite'}", **env}
     zenoh_endpoint = None
     if full.get("EVAP_ZENOH", "on") != "off":
         zenoh_endpoint = full.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")
     log_path = log_dir / f"uvicorn-{port}.log"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
+        [*(wrap or []), sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
          "--port", str(port), "--log-level", "warning", "--no-access-log",
          "--timeout-graceful-shutdown", "5"],  # an open event stream must not hold shutdown
         cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **full},
