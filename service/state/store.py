@@ -4,7 +4,8 @@ A store keeps one record per session and a little about the file itself (its sch
 whether the last process that wrote it stopped cleanly). Every method blocks: callers run
 them in the state thread (:mod:`service.state.snapshotter`), never on the event loop. An
 implementation is one class: :class:`service.state.sqlite.SQLiteStore` today; a shared store
-for replicas (Redis, SPEC 9) implements the same four methods.
+for replicas (:class:`service.state.redis.RedisStore`, SPEC 9) implements the same
+methods, and a handoff's (claim, load) beside them.
 """
 
 from __future__ import annotations
@@ -52,11 +53,17 @@ class StateStore(Protocol):
 
 def open_store(url: str, reset: bool = False) -> StateStore | None:
     """``EVAP_STATE`` -> a store: ``sqlite:///PATH`` (relative to the working directory;
-    ``sqlite:////abs/path`` absolute) or ``off`` (None)."""
+    ``sqlite:////abs/path`` absolute), ``redis://HOST:PORT/DB`` (shared by replicas) or
+    ``off`` (None)."""
     if url.strip().lower() in ("off", "none", ""):
         return None
     if url.startswith("sqlite:///"):
         from service.state.sqlite import SQLiteStore
 
         return SQLiteStore(Path(url[len("sqlite:///"):]), reset=reset)
-    raise StateFileError(f"EVAP_STATE={url!r}: expected sqlite:///PATH or off")
+    if url.startswith("redis://"):
+        from service.state.redis import RedisStore
+
+        return RedisStore(url, reset=reset)
+    raise StateFileError(f"EVAP_STATE={url!r}: expected sqlite:///PATH, redis://HOST:PORT/DB "
+                         "or off")
