@@ -97,7 +97,8 @@ class Settings(BaseSettings):
     max_event_readers: int = Field(256, ge=1, description="open event streams at most")
     state: str = Field(
         "sqlite:///evap-state.sqlite", description="where sessions outlive the process: "
-        "sqlite:///PATH (a file, relative to the working directory; sqlite:////abs/path) or off")
+        "sqlite:///PATH (a file, relative to the working directory; sqlite:////abs/path), "
+        "redis://HOST:PORT/DB (a Redis server, shared by replicas) or off")
     snapshot_s: float = Field(2.0, gt=0, description="snapshot the changed sessions this often [s]")
     drain_s: float = Field(
         10.0, gt=0, description="SIGTERM: stop intake, apply and publish what is queued, "

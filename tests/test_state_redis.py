@@ -224,6 +224,13 @@ def test_an_unreachable_redis_is_refused_with_what_to_do():
     assert "EVAP_STATE=off" in str(err.value)
 
 
+def test_a_server_on_an_unreachable_redis_does_not_start(tmp_path):
+    url = f"redis://127.0.0.1:{free_port()}/0"
+    with pytest.raises(AssertionError, match="server exited") as err:
+        start_server(tmp_path, EVAP_ZENOH="off", EVAP_STATE=url)
+    assert f"cannot reach the state store at {url}" in str(err.value)
+
+
 def test_a_password_in_the_url_is_never_in_messages():
     store = RedisStore(f"redis://:s3cret@127.0.0.1:{free_port()}/2")
     with pytest.raises(StateFileError) as err:
