@@ -270,3 +270,24 @@ class CuttingProxy:
     def close(self) -> None:
         self.loop.call_soon_threadsafe(self.server.close)
         self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+def quiesce(plant: ThreadedPlant, plants: tuple[int, ...] = (0,), timeout: float = 60.0):
+    """Stop the samples (a Bad measurement: every tick a gap) and wait until nothing is in
+    flight: each plant's status says a gap, nothing buffered, every sample answered and
+    written. Then the bridge can stop with nothing left to send, and the last status's
+    counters are final."""
+    from asyncua import ua
+
+    for i in plants:
+        plant.set_status(i, "P2", ua.StatusCodes.BadNoCommunication)
+    plant.advance()
+
+    def quiet(i):
+        n = len(plant.estimates(i))
+        s = plant.status(i)
+        return (s and s["state"] == "gap" and s["buffered"] == 0 and s["samples"] ==
+                s["answered"] + s["unanswered"] + s["refused"] == s["written"] + s[
+                    "unanswered"] + s["refused"] and n == s["written"])
+
+    wait_for(lambda: all(quiet(i) for i in plants), timeout, "the bridge to go quiet")

@@ -26,6 +26,7 @@ from opcua_helpers import (
     drive,
     plant_table,
     post_direct,
+    quiesce,
     reconstruct,
     session_k,
     start_bridge,
@@ -68,6 +69,7 @@ def test_estimates_equal_posting_the_same_samples(tmp_path, serve, plant, backen
     bridge = start_bridge(_map(tmp_path, plant, svc.url, backend), tmp_path / "bridge.log")
     try:
         drive(plant, 25, plants=(0, 1))
+        quiesce(plant, (0, 1))
     finally:
         assert bridge.stop() == 0, bridge.log()
     for i in range(2):
@@ -120,10 +122,12 @@ def test_bad_quality_and_stale_values_make_counted_gaps(tmp_path, serve, plant):
         wait_for(lambda: all(gaps(i, "stale") >= stale0[i] + 3 for i in range(2)), 30,
                  "stale gaps")
         drive(plant, 2, plants=(0, 1))
+        plant1_bad = gaps(1, "bad_quality")  # before quiesce makes every plant's y Bad
+        quiesce(plant, (0, 1))
     finally:
         assert bridge.stop() == 0, bridge.log()
     for i in range(2):
-        s = plant.status(i)  # written with the last estimate
+        s = plant.status(i)  # final: nothing was in flight
         assert s["ticks"] == s["samples"] + s["gaps"]
         assert s["gaps"] == sum(s["gap_reasons"].values())
         assert s["gaps"] == plant.writes(i)[-1]["gaps"]  # the gaps node agrees
@@ -132,7 +136,7 @@ def test_bad_quality_and_stale_values_make_counted_gaps(tmp_path, serve, plant):
         assert ks == list(range(len(ks)))
         assert s["samples"] == s["answered"] == ks[-1] + 1 == session_k(svc.url,
                                                                       f"opcua-ekf-{i}") + 1
-    assert plant.status(1)["gap_reasons"].get("bad_quality", 0) == 0  # per plant
+    assert plant1_bad == 0  # counted per plant
     assert not any(abs(w["source_time"] - bad_t) < 5e-4 for w in plant.estimates(0))
     assert any(abs(w["source_time"] - bad_t) < 5e-4 for w in plant.estimates(1))
 
@@ -151,6 +155,7 @@ def test_a_stalled_bridge_sends_missed_ticks_late_once(tmp_path, serve, plant):
         finally:
             bridge.proc.send_signal(signal.SIGCONT)
         drive(plant, 2, plants=(0, 1))
+        quiesce(plant, (0, 1))
     finally:
         assert bridge.stop() == 0, bridge.log()
     s = plant.status(0)

@@ -19,6 +19,7 @@ from opcua_helpers import (
     drive,
     plant_table,
     post_direct,
+    quiesce,
     reconstruct,
     session_k,
     start_bridge,
@@ -63,6 +64,7 @@ def test_a_plant_server_restart_loses_no_tick_and_sends_none_twice(tmp_path, ser
         time.sleep(1.5)  # not a synchronisation: the server stays away this long
         plant.start()  # the same port and plants: the simulation goes on
         drive(plant, 5)
+        quiesce(plant)
     finally:
         assert bridge.stop() == 0, bridge.log()
     assert "connection lost" in bridge.log()
@@ -96,6 +98,7 @@ def test_a_service_restart_loses_no_tick_and_sends_none_twice(tmp_path, plant, h
             time.sleep(HOLD_S)  # not a synchronisation: the sample is held this long
         svc = start_service(port, tmp_path / "service.log")  # same URL, no sessions
         drive(plant, 3)
+        quiesce(plant)
     finally:
         assert bridge.stop() == 0, bridge.log()
     try:
@@ -141,6 +144,7 @@ def test_a_lost_answer_is_not_sent_again(tmp_path, serve, plant):
             proxy.cut()
             wait_for(lambda: proxy.cuts and not proxy._armed.is_set(), 30, "a cut answer")
             drive(plant, 2)
+        quiesce(plant)
     finally:
         assert bridge.stop() == 0, bridge.log()
         proxy.close()

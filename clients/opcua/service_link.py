@@ -137,16 +137,17 @@ class PlantSession:
                     continue
                 await self._send_next()
                 self._ok()
+                continue
             except asyncio.CancelledError:
                 raise
-            except _UnreachableError as exc:
+            except (_UnreachableError, _UncertainError) as exc:
                 await self._fail(str(exc))
-            except _UncertainError as exc:
-                await self._fail(str(exc))
-                await self._reconcile_until_known()
-            except Exception as exc:  # a bug must not stop the plant's sampling
+            except Exception as exc:  # a bug or a garbled answer must not stop the sampling
                 log.exception("plant %s: unexpected error", self.sid)
                 await self._fail(f"unexpected: {exc!r}")
+            # Samples still in flight went out and their outcome is unknown (a sample not
+            # sent at all was put back in the outbox already): read the session back.
+            await self._reconcile_until_known()
 
     # --- one request ------------------------------------------------------------------------
 
@@ -288,11 +289,9 @@ class PlantSession:
     async def _reconcile_until_known(self) -> None:
         """After an unknown outcome: read the session back (retrying while the service is
         unreachable) and drop from the outbox what it applied."""
-        batch = self._inflight
-        while True:
+        while self._inflight:  # each outcome below clears it (requeued or applied)
             try:
-                await self._reconcile(batch)
-                return
+                await self._reconcile(self._inflight)
             except _UnreachableError as exc:
                 await self._fail(str(exc))
 
@@ -308,6 +307,7 @@ class PlantSession:
             return
         k = int(info["k"])
         applied = k - (base if base is not None else -1)
+        exact = 0 <= applied <= len(batch)  # else someone else posts to this session too
         if applied < 0:
             log.warning("plant %s: the session is back at k = %d, behind the %d the bridge had "
                         "acknowledged (restored from older state): %d estimates lost there",
@@ -320,7 +320,7 @@ class PlantSession:
         if applied:
             self.counters.unanswered += applied
             est = info.get("estimate")
-            recovered = bool(est and int(est.get("k", -2)) == k)
+            recovered = bool(exact and est and int(est.get("k", -2)) == k)
             if recovered:  # the last one's estimate is still the session's: write it
                 self.counters.unanswered -= 1
                 self.counters.answered += 1
