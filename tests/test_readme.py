@@ -97,3 +97,15 @@ def test_the_python_snippet_runs_as_written(server):
     assert [e["k"] for e in scope["many"]] == list(range(1, 1 + len(U)))
     last = json.loads(printed.getvalue().replace("'", '"').replace("True", "true"))
     assert last["k"] == len(U) and last["x_hat"] == scope["many"][-1]["x_hat"]
+
+
+def test_every_page_the_readme_links_exists_and_every_setting_is_documented():
+    root = Path(__file__).resolve().parent.parent
+    links = re.findall(r"\]\((docs/[^)#]+)", README)
+    assert links and all((root / link).is_file() for link in links), links
+    from service.settings import Settings
+
+    docs = README + "".join(p.read_text() for p in (root / "docs").glob("*.md"))
+    undocumented = [f"EVAP_{name.upper()}" for name in Settings.model_fields
+                    if f"EVAP_{name.upper()}" not in docs]
+    assert not undocumented, f"settings no page names: {undocumented}"
