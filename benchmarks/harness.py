@@ -84,6 +84,10 @@ def start_service(log_dir: Path, **env: str) -> Uvicorn:
     endpoint = None
     if env.get("EVAP_ZENOH", "on") != "off":
         endpoint = env.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")
-    server = start_uvicorn("service.app:app", log_dir / f"service-{free_port()}.log", **env)
+    name = f"service-{free_port()}"
+    # Snapshots on, as by default, but in a state file of its own: the default file in the
+    # working directory would be shared by services run side by side, and kept across runs.
+    env.setdefault("EVAP_STATE", f"sqlite:///{Path(log_dir).resolve() / name}.sqlite")
+    server = start_uvicorn("service.app:app", log_dir / f"{name}.log", **env)
     server.zenoh_endpoint = endpoint
     return server

@@ -159,6 +159,20 @@ def test_the_store_keeps_records_and_the_clean_flag(tmp_path):
     assert not SQLiteStore(path).open().clean  # opened (in use) and not closed cleanly
 
 
+def test_a_second_service_on_the_same_file_is_refused_until_the_first_closes(tmp_path):
+    path = tmp_path / "st.sqlite"
+    first = SQLiteStore(path)
+    first.open()
+    first.write([_record("a")], [])
+    with pytest.raises(StateFileError, match="in use by another running service") as err:
+        SQLiteStore(path).open()
+    assert str(path.resolve()) in str(err.value) and "EVAP_STATE" in str(err.value)
+    first.close()
+    second = SQLiteStore(path)
+    assert [r.session_id for r in second.open().records] == ["a"]  # nothing lost by refusing
+    second.close()
+
+
 def _valid_file(path):
     store = SQLiteStore(path)
     store.open()

@@ -7,11 +7,19 @@ snapshot survives the process being killed (not necessarily a power cut), and a 
 blocks the writer. A file that is not such a store, is damaged, or was written by a newer
 schema stops the start with a :class:`StateFileError` naming it; ``reset`` (``EVAP_STATE_RESET=1``)
 moves such a file aside instead (renamed, never deleted) and starts empty.
+
+One service at a time: ``open`` takes an exclusive lock on ``PATH.lock`` (``flock``, released
+when the store closes or the process dies), and a second service pointed at the same file
+refuses to start. Two processes on one file would each restore the other's sessions and
+overwrite each other's snapshots (two services started side by side in one working
+directory, both on the default file, did exactly that).
 """
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import sqlite3
 import time
 from pathlib import Path
@@ -41,9 +49,39 @@ class SQLiteStore:
         self.reset = reset
         self.description = f"sqlite:///{self.path}"
         self._db: sqlite3.Connection | None = None
+        self._lock: int | None = None  # the lock file's descriptor while the store is open
 
     # --- opening -----------------------------------------------------------------------
     def open(self) -> Opened:
+        self._take_lock()
+        try:
+            return self._open_or_reset()
+        except BaseException:
+            self._release_lock()
+            raise
+
+    def _take_lock(self) -> None:
+        lock_path = Path(str(self.path) + ".lock")
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o600)
+        except OSError as exc:
+            raise self._environment(exc) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StateFileError(
+                f"state file {self.path.resolve()} is in use by another running service (it "
+                f"holds {lock_path.resolve()}): give each service its own EVAP_STATE, or stop "
+                "the other one first") from None
+        self._lock = fd
+
+    def _release_lock(self) -> None:
+        if self._lock is not None:
+            os.close(self._lock)  # closing the descriptor releases the flock
+            self._lock = None
+
+    def _open_or_reset(self) -> Opened:
         try:
             return self._open()
         except _UnreadableError as exc:
@@ -80,6 +118,11 @@ class SQLiteStore:
                 raise _UnreadableError(f"a SQLite database, but not a state file of this service "
                                   f"(tables {sorted(names)})")
             try:
+                # A meta-filter session's record is about 44 KB: with SQLite's 4 KB pages each
+                # is a chain of 11 overflow pages. 64 KB pages wrote 500 such records in about
+                # half the CPU time (72 against 150 ms, checkpoints included; measured here).
+                # Only a new, empty file takes it; an existing file keeps its page size.
+                db.execute("PRAGMA page_size=65536")
                 db.execute("PRAGMA journal_mode=WAL").fetchall()
                 db.execute("PRAGMA synchronous=NORMAL")
                 db.executescript(_TABLES)
@@ -160,3 +203,4 @@ class SQLiteStore:
         if self._db is not None:
             self._db.close()
             self._db = None
+        self._release_lock()
