@@ -81,18 +81,21 @@ async def measure(map_path: Path, period: float, warmup: float, seconds: float,
     task = asyncio.create_task(bridge.run(stop, drain_s=2 * period, report_s=3600))
     await asyncio.sleep(warmup)
     before, ticks0 = bridge.stats(), bridge.ticks
-    bridge.latencies.clear()
     cpu0, wall0 = _cpu(), time.monotonic()
     other0 = {name: _proc_cpu(pid) for name, pid in others.items()}
     await asyncio.sleep(seconds)
     ticks = bridge.ticks - ticks0
+    after = bridge.stats()  # the counters over the window
     wall = time.monotonic() - wall0
     cpu = {"bridge": (_cpu() - cpu0) / wall,
            **{name: (_proc_cpu(pid) - other0[name]) / wall for name, pid in others.items()}}
+    # The window's last ticks get their period (and a margin) to be written before the stop:
+    # a stop right at the window's end cut off the writes of its last tick, and those counted
+    # as late. The latencies are those of the window's ticks, found by their scheduled times.
+    await asyncio.sleep(2 * period)
     stop.set()
     await task
-    after = bridge.stats()
-    lat = np.array(bridge.latencies)
+    lat = _window_latencies(list(bridge.latencies), wall0, ticks, period)
     delta = {k: after[k] - before[k] for k in ("ticks", "samples", "gaps", "answered",
                                                 "written", "dropped", "unanswered")}
     expected = ticks * len(cfg.plants)
@@ -105,6 +108,19 @@ async def measure(map_path: Path, period: float, warmup: float, seconds: float,
         "gap_reasons_total": after["gap_reasons"],
         "cpu_cores": cpu,  # CPU seconds per second of the window, per process
     }
+
+
+def _window_latencies(entries: list[tuple[float, float]], start: float, ticks: int,
+                      period: float) -> np.ndarray:
+    """The latencies of the ``ticks`` ticks scheduled from the first one at or after
+    ``start`` (monotonic), each plant's: the ticks of the measured window, found by their
+    scheduled times (multiples of the period from the bridge's start)."""
+    if not entries:
+        return np.zeros(0)
+    t_any = entries[0][0]
+    first = t_any + np.ceil((start - t_any) / period - 1e-9) * period
+    lo, hi = first - period / 2, first + (ticks - 0.5) * period
+    return np.array([d for t, d in entries if lo <= t < hi])
 
 
 def _cpu() -> float:

@@ -43,7 +43,7 @@ from clients.opcua.service_link import Answer, Pending, PlantSession, ServiceHea
 log = logging.getLogger("evap.opcua")
 
 HALF_WIDTH_95 = 1.959963984540054  # the normal distribution's 97.5 % quantile
-LATENCY_KEEP = 200_000  # tick-to-written latencies kept for the statistics
+LATENCY_KEEP = 200_000  # (tick time, tick-to-written latency) pairs kept for the statistics
 PLANTS_PER_POOL = 8  # plants sharing one HTTP connection pool
 
 
@@ -166,7 +166,7 @@ class PlantRunner:
                 continue
             if ok and t_tick is not None:
                 self.counters.written += 1
-                self.latencies.append(time.monotonic() - t_tick)
+                self.latencies.append((t_tick, time.monotonic() - t_tick))
 
 
 class Bridge:
@@ -176,7 +176,7 @@ class Bridge:
             url, cfg, [n.node for p in cfg.plants if p.server == url for n in p.read_nodes()],
             [n for p in cfg.plants if p.server == url for n in p.write_nodes()])
             for url in cfg.servers()}
-        self.latencies: deque[float] = deque(maxlen=LATENCY_KEEP)
+        self.latencies: deque[tuple[float, float]] = deque(maxlen=LATENCY_KEEP)
         self.runners: list[PlantRunner] = []
         self.ticks = 0
         self.started = asyncio.Event()  # set at the first tick
@@ -256,7 +256,7 @@ class Bridge:
             s = r.status()
             gaps.update(s.pop("gap_reasons"))
             total.update({k: v for k, v in s.items() if isinstance(v, int)})
-        lat = np.array(self.latencies) if self.latencies else np.zeros(0)
+        lat = np.array([d for _, d in self.latencies]) if self.latencies else np.zeros(0)
         period = self.cfg.period_s
         return {
             "plants": len(self.runners), "ticks_per_plant": self.ticks, **dict(total),

@@ -118,11 +118,6 @@ class SQLiteStore:
                 raise _UnreadableError(f"a SQLite database, but not a state file of this service "
                                   f"(tables {sorted(names)})")
             try:
-                # A meta-filter session's record is about 44 KB: with SQLite's 4 KB pages each
-                # is a chain of 11 overflow pages. 64 KB pages wrote 500 such records in about
-                # half the CPU time (72 against 150 ms, checkpoints included; measured here).
-                # Only a new, empty file takes it; an existing file keeps its page size.
-                db.execute("PRAGMA page_size=65536")
                 db.execute("PRAGMA journal_mode=WAL").fetchall()
                 db.execute("PRAGMA synchronous=NORMAL")
                 db.executescript(_TABLES)
