@@ -24,13 +24,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import signal
-import threading
 from collections import deque
 from collections.abc import AsyncIterator
 from typing import TYPE_CHECKING
 
 from service.errors import EvapError
+from service.exit_signals import chain_exit_signals
 from service.sessions import estimate_payload
 
 if TYPE_CHECKING:
@@ -174,21 +173,15 @@ class EventHub:
         an event stream never finishes; without this, stopping a service with a dashboard open
         would hang until ``--timeout-graceful-shutdown`` cancels the stream. The server's
         handler (installed with ``signal.signal`` while it serves) is chained, not replaced,
-        and it restores its predecessors itself on exit. Only from the main thread (where
-        signal handlers live); elsewhere (an app in a test thread) this does nothing.
+        and it restores its predecessors itself on exit (:func:`chain_exit_signals`).
         """
-        if threading.current_thread() is not threading.main_thread():
-            return
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous = signal.getsignal(sig)
-            if not callable(previous):
-                continue
-
-            def handler(signum, frame, previous=previous):
+        def make_handler(previous):
+            def handler(signum, frame):
                 loop.call_soon_threadsafe(self.end_all)
                 previous(signum, frame)
+            return handler
 
-            signal.signal(sig, handler)
+        chain_exit_signals(make_handler)
 
     # --- one response ----------------------------------------------------------------------
     async def stream(self, reader: Reader) -> AsyncIterator[str]:

@@ -24,6 +24,8 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from service.exit_signals import chain_exit_signals
+
 if TYPE_CHECKING:
     from service.sessions import SessionStore
     from service.settings import Settings
@@ -82,20 +84,18 @@ class Lifecycle:
         reloads. Only from the main thread (where signal handlers live); else nothing."""
         if threading.current_thread() is not threading.main_thread():
             return
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous = signal.getsignal(sig)
-            if not callable(previous):
-                continue
 
-            def handler(signum, frame, previous=previous):
+        def make_handler(previous):
+            def handler(signum, frame):
                 if self._signalled:  # a second signal: the server's handler now
                     previous(signum, frame)
                     return
                 self._signalled = True
                 # From a signal handler only call_soon_threadsafe is safe (the loop's pipe).
                 loop.call_soon_threadsafe(self._drain_then, previous, signum, frame)
+            return handler
 
-            signal.signal(sig, handler)
+        chain_exit_signals(make_handler)
         loop.add_signal_handler(signal.SIGHUP, self._on_sighup)
         self._hup_installed = True
 
