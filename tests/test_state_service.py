@@ -5,10 +5,14 @@ a state directory that is read-only or full is reported with what to do."""
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import signal
+import sqlite3
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -359,10 +363,26 @@ needs_mount = pytest.mark.skipif(not _can_mount(), reason="needs `unshare -m` an
                                  "(a mount namespace of its own for the server)")
 
 
-def _in_tmpfs(directory, options: str) -> list[str]:
-    """The server in a mount namespace of its own where ``directory`` is a tmpfs."""
+def _in_tmpfs(directory, options: str, then: str = "true") -> list[str]:
+    """The server in a mount namespace of its own where ``directory`` is a tmpfs (and the
+    shell command ``then`` has run in it)."""
     return ["unshare", "-m", "sh", "-c",
-            f'mount -t tmpfs -o {options} tmpfs "{directory}" && exec "$@"', "sh"]
+            f'mount -t tmpfs -o {options} tmpfs "{directory}" && {then} && exec "$@"', "sh"]
+
+
+def _rows(srv, directory, copy_to) -> dict[str, int]:
+    """The sessions (id -> k) in the state file of a server in its own mount namespace, read
+    from a copy (SQLite resolves ``/proc/PID/root`` to this namespace's root); a copy torn by
+    a write in progress reads as nothing."""
+    source = Path(f"/proc/{srv.proc.pid}/root{directory}")
+    for name in ("state.sqlite", "state.sqlite-wal"):
+        if (source / name).exists():
+            shutil.copyfile(source / name, copy_to / name)
+    try:
+        with contextlib.closing(sqlite3.connect(copy_to / "state.sqlite")) as db:
+            return dict(db.execute("SELECT id, k FROM sessions").fetchall())
+    except sqlite3.DatabaseError:
+        return {}
 
 
 @needs_mount
@@ -379,10 +399,17 @@ def test_a_read_only_state_directory_stops_the_start_with_its_message(tmp_path):
 
 @needs_mount
 def test_a_full_disk_is_counted_and_retried_and_the_service_keeps_serving(tmp_path):
+    """The disk fills up around a ballast file; removing it (what an operator does: free
+    space) lets the retried write through. Deleting sessions is not a way to make room in
+    a full WAL-mode SQLite file: its deletion needs journal room too (a 32 KB record's,
+    measured), so the test does not rely on it."""
     d = tmp_path / "small"
     d.mkdir()
-    srv = start_server(tmp_path, wrap=_in_tmpfs(d, "size=512k"), EVAP_ZENOH="off",
-                       EVAP_SNAPSHOT_S="0.5", EVAP_STATE=f"sqlite:///{d / 'state.sqlite'}")
+    ballast = d / "ballast"  # 3.5 MB of the 4 MB: the state file has 512 KB
+    srv = start_server(tmp_path, wrap=_in_tmpfs(d, "size=4m", f"head -c 3670016 /dev/zero > "
+                                                f'"{ballast}"'),
+                       EVAP_ZENOH="off", EVAP_SNAPSHOT_S="0.5",
+                       EVAP_STATE=f"sqlite:///{d / 'state.sqlite'}")
     try:
         data = experiments(40, 300, seed=61)
         with httpx.Client(base_url=srv.url, timeout=60.0) as c:
@@ -398,9 +425,17 @@ def test_a_full_disk_is_counted_and_retried_and_the_service_keeps_serving(tmp_pa
             assert "full" in state["last_error"]
             assert c.post(f"/sessions/{sessions[0][0]}/samples",
                           json={"u": [191.7, 215.9], "y": [49.7]}).status_code == 200
-            for sid, *_ in sessions[4:]:  # room again: the retried write goes through
-                assert c.delete(f"/sessions/{sid}").status_code == 204
+            assert "work again" not in srv.log()
+            # The tmpfs exists in the server's mount namespace only: reached through its root.
+            Path(f"/proc/{srv.proc.pid}/root{ballast}").unlink()
             wait_for(lambda: "work again" in srv.log(), 30, "a retried write to succeed")
+            assert c.get("/readyz").json()["state"]["last_error"] is None
+            # Everything the service holds is in the file, at the k the service reports.
+            live = {sid: c.get(f"/sessions/{sid}").json()["k"] for sid, *_ in sessions}
+            assert len(set(live.values())) == 2  # the one that took a sample more is newer
+            copy = tmp_path / "copy"
+            copy.mkdir()
+            wait_for(lambda: _rows(srv, d, copy) == live, 30, "all 40 in the file")
         assert "database or disk is full" in srv.log()
     finally:
         srv.stop()
