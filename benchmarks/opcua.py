@@ -16,7 +16,9 @@ at ``period_s = --period``. After ``--warmup`` seconds it measures for ``--secon
 - the counters (ticks, samples, gaps, answered, written, dropped) over the window and the
   bridge process's CPU use.
 
-Each of the three runs in its own process, so the figures include the OPC UA and HTTP hops.
+Each of the three runs in its own process, so the figures include the OPC UA and HTTP hops
+(``--via zenoh``: the Zenoh hop instead of HTTP, the map's service the service's Zenoh
+endpoint).
 On a shared machine the figures say what the machine gave this run; the JSON records the
 load average.
 """
@@ -137,6 +139,9 @@ def main() -> None:
     p.add_argument("--warmup", type=float, default=10.0)
     p.add_argument("--backend", default="meta_filter", choices=["meta_filter", "ekf"])
     p.add_argument("--model", type=Path, default=ROOT / "models" / "meta_filter.pt")
+    p.add_argument("--via", default="rest", choices=["rest", "zenoh"],
+                   help="the bridge's link to the service: REST (the map's service a URL) or "
+                        "Zenoh (the service's Zenoh endpoint)")
     p.add_argument("--json", type=Path, help="also write the JSON here")
     a = p.parse_args()
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
@@ -144,12 +149,13 @@ def main() -> None:
     out = Path(tempfile.mkdtemp(prefix="bench-opcua-"))
     machine = {"cpus": os.cpu_count(), "platform": platform.platform(),
                "python": platform.python_version(), "loadavg_before": os.getloadavg()}
-    env = {"EVAP_ZENOH": "off", "EVAP_DEFAULT_BACKEND": a.backend,
+    env = {"EVAP_ZENOH": "on" if a.via == "zenoh" else "off", "EVAP_DEFAULT_BACKEND": a.backend,
            "EVAP_MODEL": str(a.model) if a.backend == "meta_filter" else "/nonexistent.pt"}
     svc = start_service(out, **env)
     plants = None
     try:
-        plants, map_path = start_plants(a.plants, a.period, svc.url, a.backend, out)
+        service = svc.zenoh_endpoint if a.via == "zenoh" else svc.url
+        plants, map_path = start_plants(a.plants, a.period, service, a.backend, out)
         result = asyncio.run(measure(map_path, a.period, a.warmup, a.seconds,
                                      {"plant_server": plants.pid, "service": svc.proc.pid}))
     finally:
@@ -162,7 +168,7 @@ def main() -> None:
         svc.stop()
     machine["loadavg_after"] = os.getloadavg()
     report = {"benchmark": "opcua", "plants": a.plants, "period_s": a.period,
-              "backend": a.backend, "seconds": a.seconds, "warmup_s": a.warmup,
+              "backend": a.backend, "via": a.via, "seconds": a.seconds, "warmup_s": a.warmup,
               "machine": machine, **result,
               "every_tick_answered_within_period": result["answered_within_period"] == 1.0}
     text = json.dumps(report, indent=2)

@@ -99,6 +99,36 @@ def test_estimates_equal_posting_the_same_samples(tmp_path, serve, plant, backen
         assert session_k(svc.url, f"opcua-{backend}-{i}") == ks[-1]
 
 
+def test_over_zenoh_the_estimates_equal_posting_the_same_samples(tmp_path, serve, plant):
+    """The map's service a Zenoh endpoint: the bridge publishes on evap/<id>/samples (the
+    service creates the sessions, EKF its default backend) and writes what comes back on
+    evap/<id>/x_hat; the same samples posted over REST give the same estimates, to the bit."""
+    svc = serve()  # Zenoh on, listening on its own loopback port
+    bridge = start_bridge(_map(tmp_path, plant, svc.zenoh_endpoint, "ekf"),
+                          tmp_path / "bridge.log")
+    try:
+        drive(plant, 25, plants=(0, 1))
+        quiesce(plant, (0, 1))
+    finally:
+        assert bridge.stop() == 0, bridge.log()
+    assert "over Zenoh" not in bridge.log()  # no warning: the backend is the mapped one
+    for i in range(2):
+        writes = plant.estimates(i)
+        ks = [w["k"] for w in writes]
+        assert ks == list(range(len(ks))) and len(ks) >= 25, f"plant {i}: k written {ks}"
+        U, Y = reconstruct(plant, i, writes)
+        U[:, 1] = (1 / T_PER_H) * (U[:, 1] * T_PER_H) + 0.0
+        ref = post_direct(svc.url, "ekf", U, Y, session=f"direct-zenoh-{i}")
+        np.testing.assert_array_equal([[w["X2_hat"], w["P2_hat"]] for w in writes],
+                                      [r["x_hat"] for r in ref])
+        np.testing.assert_array_equal([[w["X2_std"], w["P2_std"]] for w in writes],
+                                      HALF_WIDTH_95 * np.array([r["x_std"] for r in ref]))
+        status = json.loads(writes[-1]["status"])
+        assert (status["dropped"], status["unanswered"], status["refused"]) == (0, 0, 0)
+        assert status["answered"] == ks[-1] + 1
+        assert session_k(svc.url, f"opcua-ekf-{i}") == ks[-1]  # created by the samples
+
+
 def test_bad_quality_and_stale_values_make_counted_gaps(tmp_path, serve, plant):
     svc = serve(EVAP_ZENOH="off")
     bridge = start_bridge(_map(tmp_path, plant, svc.url, "ekf", stale_s=1.0),

@@ -40,6 +40,20 @@ def test_a_minimal_map(tmp_path):
     assert p.server == "opc.tcp://127.0.0.1:4840" and p.x_std is None and p.stale_s == 5.0
 
 
+ZBRIDGE = BRIDGE.replace("http://127.0.0.1:8000", "tcp/127.0.0.1:7447")
+
+
+def test_a_zenoh_service(tmp_path, monkeypatch):
+    monkeypatch.setenv("EVAP_TEST_ZENOH_PW", "s3cret")
+    cfg = _load(tmp_path, BRIDGE.replace("http://127.0.0.1:8000", "tls/127.0.0.1:7447")
+                + 'zenoh_user = "p7"\nzenoh_password_env = "EVAP_TEST_ZENOH_PW"\n' + PLANT)
+    assert cfg.over_zenoh and cfg.service == "tls/127.0.0.1:7447"
+    assert (cfg.zenoh_mode, cfg.zenoh_user, cfg.zenoh_password.reveal()) == ("client", "p7",
+                                                                              "s3cret")
+    assert "s3cret" not in repr(cfg)
+    assert not _load(tmp_path, BRIDGE + PLANT).over_zenoh
+
+
 @pytest.mark.parametrize("text, message", [
     (BRIDGE.replace("server", "sever") + PLANT, "unknown key(s) sever"),
     (BRIDGE + PLANT.replace('"ekf"', '"kalman"'), "backend = 'kalman'"),
@@ -49,7 +63,17 @@ def test_a_minimal_map(tmp_path):
     (BRIDGE + PLANT.replace('"evap-7"', '"evap/7"'), "session = 'evap/7'"),
     (BRIDGE + PLANT + PLANT, "session 'evap-7' is mapped twice"),
     (BRIDGE + PLANT.replace("P7.X2_hat", "P7.P2"), "used twice: ns=2;s=P7.P2"),
-    (BRIDGE.replace("http://127.0.0.1:8000", "tcp/127.0.0.1:7447") + PLANT, "Zenoh endpoint"),
+    (ZBRIDGE + 'api_key = "k"\n' + PLANT,
+     "api_key is the REST service's"),
+    (ZBRIDGE + 'zenoh_user = "p7"\n' + PLANT, "zenoh_user and zenoh_password"),
+    (BRIDGE.replace("http://127.0.0.1:8000", "tcp/10.1.2.3:7447") + 'zenoh_user = "p7"\n'
+     'zenoh_password = "pw"\n' + PLANT, "in clear to 10.1.2.3: use a tls/ endpoint"),
+    (BRIDGE.replace("http://127.0.0.1:8000", "tcp/127.0.0.1") + PLANT, "tcp/HOST:PORT"),
+    (ZBRIDGE + 'zenoh_mode = "router"\n' + PLANT, "zenoh_mode = 'router'"),
+    (ZBRIDGE
+     + PLANT.replace('backend = "ekf"', 'backend = "ekf"\nparams = {UA2 = 7.1}'),
+     "only the REST service takes"),
+    (BRIDGE + 'zenoh_user = "p7"\n' + PLANT, "is a REST URL"),
     (BRIDGE.replace("127.0.0.1:8000", "10.1.2.3:8000") + 'api_key = "k"\n' + PLANT,
      "in clear to 10.1.2.3"),
     (BRIDGE + "period_s = 0\n" + PLANT, "period_s = 0: must be > 0"),

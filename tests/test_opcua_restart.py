@@ -131,6 +131,50 @@ def _check_service_restart(plant, svc, away: list[float]) -> None:
                                   [r["x_hat"] for r in ref])
 
 
+def test_over_zenoh_a_service_restart_loses_no_tick_and_sends_none_twice(tmp_path, plant):
+    """The map's service a Zenoh endpoint; the service stopped (SIGINT) and started again on
+    that endpoint without its sessions. While it is away no sample can be published (no
+    subscriber matches): the ticks wait in the outbox and go, in order, once it is back."""
+    port, zport = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    env = {"EVAP_ZENOH": "on", "EVAP_ZENOH_LISTEN": endpoint}
+    svc = start_service(port, tmp_path / "service.log", **env)
+    bridge = _start(tmp_path, plant, endpoint)
+    away: list[float] = []
+    try:
+        drive(plant, 4)
+        svc.proc.send_signal(signal.SIGINT)
+        svc.proc.wait(30)
+        for _ in range(3):
+            plant.advance()
+            away.append(plant.last_time())
+            time.sleep(HOLD_S)  # not a synchronisation: the sample is held this long
+        svc = start_service(port, tmp_path / "service.log", **env)
+        drive(plant, 3)
+        quiesce(plant)
+    finally:
+        assert bridge.stop() == 0, bridge.log()
+    try:
+        writes = plant.estimates(0)
+        segments = _segments([w["k"] for w in writes])
+        assert len(segments) == 2 and all(seg == list(range(len(seg))) for seg in segments)
+        s = plant.status(0)
+        assert s["dropped"] == 0 and s["unanswered"] == 0 and s["refused"] == 0
+        assert s["samples"] == s["answered"] == len(writes)
+        times = [w["source_time"] for w in writes]
+        assert times == sorted(times)
+        for t in away:
+            assert any(abs(x - t) < 5e-4 for x in times), "a sample of the outage is missing"
+        new = writes[-len(segments[-1]):]
+        assert session_k(svc.url, "restart-0") == new[-1]["k"]
+        U, Y = reconstruct(plant, 0, new)
+        ref = post_direct(svc.url, "ekf", U, Y, session="direct-zenoh-restart")
+        np.testing.assert_array_equal([[w["X2_hat"], w["P2_hat"]] for w in new],
+                                      [r["x_hat"] for r in ref])
+    finally:
+        svc.stop()
+
+
 def test_a_lost_answer_is_not_sent_again(tmp_path, serve, plant):
     """The connection breaks after the service applied a sample and before its answer
     arrived: the bridge reads the session back, sends nothing twice, and writes the estimate

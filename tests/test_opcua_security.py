@@ -188,3 +188,43 @@ def test_the_access_key_is_sent(tmp_path, serve):
         assert got.status_code == 200 and got.json()["k"] == ks[-1]
     finally:
         plant.close()
+
+
+def test_over_zenoh_the_plants_zenoh_user_is_its_credential(tmp_path, serve):
+    """The service a Zenoh router with users (SPEC 7): the bridge over Zenoh with its user's
+    password (zenoh_password_env) feeds the session <user>.<name> that the ACL grants it; with
+    a wrong password it cannot connect, says the service is not there, and sends nothing
+    (the estimates node is never written); the password is never logged."""
+    users = tmp_path / "users.txt"
+    users.write_text(f"acme:{PASSWORD}\n")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    svc = serve(EVAP_ZENOH="on", EVAP_ZENOH_MODE="router", EVAP_ZENOH_USERS=str(users),
+                EVAP_ZENOH_LISTEN=endpoint)
+    wait_for(lambda: httpx.get(svc.url + "/readyz").json()["zenoh"]["up"], 60,
+             "the service's Zenoh router")
+    plant = ThreadedPlant(n=1, port=free_port(), seed=13)
+    plant.start()
+    plant.advance()
+    try:
+        for run, password in enumerate((WRONG, PASSWORD)):
+            path = tmp_path / f"map-{run}.toml"
+            path.write_text(bridge_table(plant.srv.url, endpoint, extra='zenoh_user = "acme"\n'
+                                         'zenoh_password_env = "EVAP_TEST_ZENOH_PASSWORD"')
+                            + plant_table(plant, 0, "acme.zenoh-0", "ekf"))
+            bridge = start_bridge(path, tmp_path / f"bridge-{run}.log",
+                                  EVAP_TEST_ZENOH_PASSWORD=password)
+            try:
+                if password == PASSWORD:
+                    drive(plant, 3)
+                else:
+                    wait_for(lambda b=bridge: "no estimation service subscribed" in b.log(), 60,
+                             "the bridge to say the service is not there")
+                    plant.advance()
+                    assert not plant.estimates(0)
+            finally:
+                assert bridge.stop() == 0, bridge.log()
+            assert PASSWORD not in bridge.log() and WRONG not in bridge.log()
+        ks = [w["k"] for w in plant.estimates(0)]
+        assert ks == list(range(len(ks))) and len(ks) >= 3
+    finally:
+        plant.close()

@@ -2,7 +2,8 @@
 
 The bridge runs beside the service. For every OPC UA server in the map it holds one connection
 and one subscription (:mod:`clients.opcua.plant_link`); for every plant, one session at the
-service (:mod:`clients.opcua.service_link`). Its own clock ticks every ``period_s``, aligned to
+service (:mod:`clients.opcua.service_link` over REST, :mod:`clients.opcua.zenoh_link` when the
+map's ``service`` is a Zenoh endpoint). Its own clock ticks every ``period_s``, aligned to
 whole multiples of the period in Unix time; at each tick every plant's latest Good, fresh
 values become one sample (:mod:`clients.opcua.sampling`), or a counted gap. A tick the process
 missed (it was stalled) is taken late, in order, with the values known at its time, and never
@@ -14,7 +15,7 @@ The process never stops for a plant or a service that goes away: it reconnects (
 buffers (bounded, counted). It stops on SIGINT or SIGTERM, after sending what it can within
 ``--drain-s``.
 
-Imports the bridge's modules, asyncua and httpx; nothing of the service.
+Imports the bridge's modules, asyncua, httpx and zenoh; nothing of the service.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from clients.opcua import sampling
 from clients.opcua.mapfile import BridgeConfig, MapError, PlantMap, load
 from clients.opcua.plant_link import ServerLink
 from clients.opcua.service_link import Answer, Pending, PlantSession, ServiceHealth
+from clients.opcua.zenoh_link import ZenohPlantSession, ZenohService
 
 log = logging.getLogger("evap.opcua")
 
@@ -61,10 +63,13 @@ class PlantRunner:
     """One plant: its ticks, its session, the writes of its estimates (in order)."""
 
     def __init__(self, plant: PlantMap, link: ServerLink, cfg: BridgeConfig,
-                 http: httpx.AsyncClient, latencies: deque, health: ServiceHealth):
+                 service: httpx.AsyncClient | ZenohService, latencies: deque,
+                 health: ServiceHealth):
         self.plant, self.link, self.cfg = plant, link, cfg
         self.counters = PlantCounters()
-        self.session = PlantSession(plant, cfg, http, self.on_answers, health)
+        self.session = (ZenohPlantSession(plant, cfg, service, self.on_answers, health)
+                        if isinstance(service, ZenohService) else
+                        PlantSession(plant, cfg, service, self.on_answers, health))
         self.latencies = latencies
         self.last_gap: sampling.Gap | None = None
         self._writes: deque[tuple[list, float | None, float | None]] = deque()
@@ -190,14 +195,24 @@ class Bridge:
         limits = httpx.Limits(max_connections=PLANTS_PER_POOL + 1,
                               max_keepalive_connections=PLANTS_PER_POOL + 1)
         async with contextlib.AsyncExitStack() as stack:
-            pools = [await stack.enter_async_context(httpx.AsyncClient(
-                timeout=self.cfg.request_timeout_s, limits=limits)) for _ in range(n_pools)]
             health = ServiceHealth()
+            tasks = []
+            if self.cfg.over_zenoh:  # one Zenoh session for all plants
+                zenoh_service = ZenohService(self.cfg)
+                stack.callback(zenoh_service.close)
+                tasks.append(asyncio.create_task(zenoh_service.connect(), name="zenoh"))
+                pools = [zenoh_service] * n_pools
+            else:
+                pools = [await stack.enter_async_context(httpx.AsyncClient(
+                    timeout=self.cfg.request_timeout_s, limits=limits))
+                    for _ in range(n_pools)]
             self.runners = [PlantRunner(p, self.links[p.server], self.cfg,
                                         pools[i // PLANTS_PER_POOL], self.latencies, health)
                             for i, p in enumerate(self.cfg.plants)]
-            tasks = [asyncio.create_task(link.run(), name=f"link {url}")
-                     for url, link in self.links.items()]
+            if self.cfg.over_zenoh:
+                stack.callback(lambda: [r.session.close() for r in self.runners])
+            tasks += [asyncio.create_task(link.run(), name=f"link {url}")
+                      for url, link in self.links.items()]
             tasks += [asyncio.create_task(link.write_loop(), name=f"writes {url}")
                       for url, link in self.links.items()]
             for r in self.runners:
@@ -290,9 +305,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m clients.opcua_bridge",
         description="Bridge plants on OPC UA to the estimation service: sample the mapped nodes "
-                    "every period_s, send each plant's sample to its session over REST, write "
-                    "the estimates back to the plant's nodes. The map file's format: "
-                    "docs/opcua.md (SPEC 10).")
+                    "every period_s, send each plant's sample to its session (over REST, or "
+                    "over Zenoh when the map's service is a Zenoh endpoint such as "
+                    "tcp/127.0.0.1:7447), write the estimates back to the plant's nodes. The "
+                    "map file's format: docs/opcua.md (SPEC 10).")
     p.add_argument("map", help="the map file (TOML)")
     p.add_argument("--check", action="store_true",
                    help="check the map file, print what it maps, and exit")

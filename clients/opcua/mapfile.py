@@ -6,6 +6,9 @@
     stale_s = 5.0                            # values older than this make a gap (0: off)
     service = "http://127.0.0.1:8000"        # the estimation service's REST URL
     api_key_env = "EVAP_API_KEY"             # or api_key_file = "...", or api_key = "..."
+    # or over Zenoh: service = "tcp/127.0.0.1:7447" (or "tls/..."), and optionally
+    # zenoh_mode = "client", zenoh_user = "plant7", zenoh_password_env = "EVAP_ZENOH_PASSWORD",
+    # zenoh_config = "zenoh.json5" (the rest: a TLS endpoint's root_ca_certificate)
 
     [security]                               # optional: Basic256Sha256, user and password
     certificate = "pki/bridge-cert.der"
@@ -124,7 +127,7 @@ class BridgeConfig:
     path: Path
     period_s: float
     stale_s: float
-    service: str
+    service: str  # a REST URL, or a Zenoh endpoint (tcp/..., tls/...)
     api_key: Secret | None
     buffer: int  # ticks held per plant while the service is unreachable
     max_batch: int  # samples in one request at most (a backlog is sent in batches)
@@ -134,6 +137,14 @@ class BridgeConfig:
     publish_ms: float  # the subscription's publishing interval
     security: Security
     plants: tuple[PlantMap, ...]
+    zenoh_mode: str = "client"
+    zenoh_user: str | None = None
+    zenoh_password: Secret | None = None
+    zenoh_config: Path | None = None
+
+    @property
+    def over_zenoh(self) -> bool:
+        return self.service.startswith(ZENOH_SCHEMES)
 
     def servers(self) -> list[str]:
         return list(dict.fromkeys(p.server for p in self.plants))
@@ -141,7 +152,10 @@ class BridgeConfig:
 
 _BRIDGE_KEYS = {"server", "period_s", "stale_s", "service", "api_key", "api_key_env",
                 "api_key_file", "buffer", "max_batch", "request_timeout_s", "reconnect_min_s",
-                "reconnect_max_s", "publish_ms", "allow_insecure_http"}
+                "reconnect_max_s", "publish_ms", "allow_insecure_http", "zenoh_mode",
+                "zenoh_user", "zenoh_password", "zenoh_password_env", "zenoh_password_file",
+                "zenoh_config"}
+ZENOH_SCHEMES = ("tcp/", "tls/", "quic/", "udp/")
 _SECURITY_KEYS = {"policy", "mode", "certificate", "private_key", "server_certificate",
                   "rejected_dir", "application_uri", "user", "password", "password_env",
                   "password_file"}
@@ -172,18 +186,18 @@ def parse(doc: dict[str, Any], path: Path) -> BridgeConfig:
     period_s = _positive(_get(bridge, "period_s", (int, float), here, 1.0), f"{here} period_s")
     stale_s = _non_negative(_get(bridge, "stale_s", (int, float), here, 5.0), f"{here} stale_s")
     service = _get(bridge, "service", str, here, "http://127.0.0.1:8000")
-    if service.startswith(("tcp/", "tls/", "udp/", "quic/")):
-        raise MapError(f"{here} service = {service!r}: a Zenoh endpoint; this bridge speaks to "
-                       "the service over REST only: give its URL, e.g. http://127.0.0.1:8000")
-    parsed = urlparse(service)
-    if parsed.scheme not in ("http", "https") or not parsed.hostname:
-        raise MapError(f"{here} service = {service!r}: expected http://HOST:PORT or https://...")
     api_key = _secret(bridge, "api_key", path, here)
-    if (api_key and parsed.scheme == "http" and not _loopback(parsed.hostname)
-            and not _get(bridge, "allow_insecure_http", bool, here, False)):
-        raise MapError(f"{here}: the access key would cross the network in clear to "
-                       f"{parsed.hostname}: use an https:// service URL (or set "
-                       "allow_insecure_http = true if the link is protected otherwise)")
+    zenoh = _zenoh(bridge, service, api_key, path, here)
+    if not zenoh:
+        parsed = urlparse(service)
+        if parsed.scheme not in ("http", "https") or not parsed.hostname:
+            raise MapError(f"{here} service = {service!r}: expected http://HOST:PORT, "
+                           "https://..., or a Zenoh endpoint tcp/HOST:PORT or tls/HOST:PORT")
+        if (api_key and parsed.scheme == "http" and not _loopback(parsed.hostname)
+                and not _get(bridge, "allow_insecure_http", bool, here, False)):
+            raise MapError(f"{here}: the access key would cross the network in clear to "
+                           f"{parsed.hostname}: use an https:// service URL (or set "
+                           "allow_insecure_http = true if the link is protected otherwise)")
     security = _security(doc, path)
     plants_raw = doc.get("plant")
     if not isinstance(plants_raw, list) or not plants_raw:
@@ -191,6 +205,11 @@ def parse(doc: dict[str, Any], path: Path) -> BridgeConfig:
     plants = tuple(_plant(p, i, server, stale_s, where) for i, p in enumerate(plants_raw, 1))
     seen: set[str] = set()
     for p in plants:
+        if zenoh and p.params:
+            raise MapError(f"{where}: session {p.session!r} has params, which only the REST "
+                           "service takes (a session created over Zenoh has the nominal "
+                           "plant): use the service's URL, or create the session over REST "
+                           "first")
         if p.session in seen:
             raise MapError(f"{where}: session {p.session!r} is mapped twice: one plant, one "
                            "session")
@@ -211,7 +230,7 @@ def parse(doc: dict[str, Any], path: Path) -> BridgeConfig:
                                   f"{here} reconnect_max_s"),
         publish_ms=_positive(_get(bridge, "publish_ms", (int, float), here,
                                   min(100.0, 250.0 * period_s)), f"{here} publish_ms"),
-        security=security, plants=plants)
+        security=security, plants=plants, **zenoh)
     if cfg.reconnect_max_s < cfg.reconnect_min_s:
         raise MapError(f"{here}: reconnect_max_s must be >= reconnect_min_s")
     return cfg
@@ -386,6 +405,42 @@ def _resolve(name: str, path: Path) -> Path:
 def _path(t: dict, key: str, path: Path, here: str) -> Path | None:
     v = _get(t, key, str, here, None)
     return None if v is None else _resolve(v, path)
+
+
+def _zenoh(bridge: dict, service: str, api_key: Secret | None, path: Path, here: str) -> dict:
+    """The Zenoh settings of a ``service`` that is a Zenoh endpoint ({} for a REST URL)."""
+    named = sorted(k for k in bridge if k.startswith("zenoh_"))
+    if not service.startswith(ZENOH_SCHEMES):
+        if named:
+            raise MapError(f"{here} {named[0]}: Zenoh settings, but service = {service!r} is "
+                           "a REST URL: give a Zenoh endpoint (tcp/HOST:PORT) or drop them")
+        return {}
+    _, _, address = service.partition("/")
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not host or "," in service:
+        raise MapError(f"{here} service = {service!r}: a Zenoh endpoint is tcp/HOST:PORT (or "
+                       "tls/, quic/, udp/), one endpoint")
+    if api_key is not None:
+        raise MapError(f"{here}: api_key is the REST service's; over Zenoh the service knows "
+                       "its plants by Zenoh user: give zenoh_user and zenoh_password_env")
+    mode = _get(bridge, "zenoh_mode", str, here, "client")
+    if mode not in ("client", "peer"):
+        raise MapError(f"{here} zenoh_mode = {mode!r}: \"client\" (to a router, or to the "
+                       "service itself) or \"peer\"")
+    user = _get(bridge, "zenoh_user", str, here, None)
+    password = _secret(bridge, "zenoh_password", path, here)
+    if (user is None) != (password is None):
+        raise MapError(f"{here}: give zenoh_user and zenoh_password (or _env, _file) together")
+    if password is not None and not service.startswith(("tls/", "quic/")) \
+            and not _loopback(host.strip("[]")):
+        raise MapError(f"{here}: the Zenoh password would cross the network in clear to "
+                       f"{host}: use a tls/ endpoint")
+    config = _get(bridge, "zenoh_config", str, here, None)
+    config_path = _resolve(config, path) if config is not None else None
+    if config_path is not None and not config_path.is_file():
+        raise MapError(f"{here} zenoh_config: no file {config_path}")
+    return {"zenoh_mode": mode, "zenoh_user": user, "zenoh_password": password,
+            "zenoh_config": config_path}
 
 
 def _secret(t: dict, key: str, path: Path, here: str) -> Secret | None:

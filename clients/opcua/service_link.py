@@ -165,7 +165,7 @@ class PlantSession:
         if r.status_code == 200:
             got = r.json()
             estimates = [got] if n == 1 else got["estimates"]
-            answers = [_answer(p, e) for p, e in zip(batch, estimates, strict=True)]
+            answers = [answer_from(p, e) for p, e in zip(batch, estimates, strict=True)]
             self._inflight = []
             self.acked_k = answers[-1].k
             self.counters.answered += n
@@ -324,7 +324,7 @@ class PlantSession:
             if recovered:  # the last one's estimate is still the session's: write it
                 self.counters.unanswered -= 1
                 self.counters.answered += 1
-                await self.on_answers([_answer(batch[applied - 1], est)])
+                await self.on_answers([answer_from(batch[applied - 1], est)])
             log.warning("plant %s: %d sample(s) were applied without an answer reaching the "
                         "bridge; not sent again (%d estimate(s) lost%s)", self.sid, applied,
                         applied - recovered, ", the last read back" if recovered else "")
@@ -346,7 +346,7 @@ class PlantSession:
         self._delay = min(2 * self._delay, self.cfg.reconnect_max_s)
 
 
-def _answer(p: Pending, e: dict) -> Answer:
+def answer_from(p: Pending, e: dict) -> Answer:
     std = e.get("x_std")
     return Answer(p, int(e["k"]), [float(v) for v in e["x_hat"]],
                   [float(v) for v in std] if std and all(math.isfinite(v) for v in std) else None,
