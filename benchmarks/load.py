@@ -19,9 +19,14 @@ loopback, multicast off), then:
 
 The cost of access keys (SPEC 7): ``--keys on`` runs the HTTP legs against a service with a
 keys file (every request carries ``Authorization: Bearer``); ``--keys both`` starts both
-services (the same settings, Zenoh on in both, but the keys file) and alternates their wrk legs,
-``--keys-rounds`` rounds each, and reports each leg, the medians and
-``keys_on_over_off`` (keys-on samples/s over keys-off). The Zenoh legs run on the service
+services (the same settings, Zenoh on in both, but the keys file) and alternates their wrk legs
+(off-on, then on-off, ...: neither always goes first),
+``--keys-rounds`` rounds each, and reports each leg, the medians,
+``keys_on_over_off`` (keys-on samples/s over keys-off) and its value per round; beside them,
+``auth_check_us``, the access check of one request measured in this process (keys off and
+on, a file of 100 keys), and ``auth_check_share_of_request``, what it adds to a request as a
+share of a keys-off request's time (the legs' noise is larger than 5 %: this says what the
+keys themselves cost). The Zenoh legs run on the service
 without keys (HTTP keys play no part there).
 
     python -m benchmarks.load --backends ekf --keys both --seconds 10 --no-zenoh
@@ -274,20 +279,58 @@ def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window:
                       "each_run": bursts}}
 
 
-def bench_keys(url_off: str, url_on: str, key: str, backend: str, a, label: str) -> dict:
-    """wrk legs alternated between the service without keys and the one with them."""
+def bench_keys(url_off: str, url_on: str, key: str, key_file: Path, backend: str, a,
+               label: str) -> dict:
+    """wrk legs alternated between the service without keys and the one with them, in the
+    order off-on, on-off, off-on, ... so that neither always runs first."""
     legs: dict[str, list[dict]] = {"off": [], "on": []}
     for r in range(a.keys_rounds):
-        for mode, url in (("off", url_off), ("on", url_on)):
+        pair = (("off", url_off), ("on", url_on))
+        for mode, url in (pair if r % 2 == 0 else pair[::-1]):
             print(f"{label}: HTTP with wrk for {a.seconds:g} s, keys {mode} "
                   f"({r + 1}/{a.keys_rounds}) ...", file=sys.stderr)
             legs[mode].append(bench_http(url, backend, a.seconds, a.wrk_threads,
                                          key if mode == "on" else None))
     med = {mode: float(np.median([leg["samples_per_s"] for leg in runs]))
            for mode, runs in legs.items()}
+    pairs = [on["samples_per_s"] / off["samples_per_s"]
+             for on, off in zip(legs["on"], legs["off"], strict=True)]
+    check = auth_check_us(key_file)
     return {"samples_per_s_median_keys_off": med["off"], "samples_per_s_median_keys_on": med["on"],
             "keys_on_over_off": med["on"] / med["off"] if med["off"] else None,
+            "keys_on_over_off_per_round": pairs,
+            "auth_check_us": check,
+            # what the check adds to one request, as a share of a keys-off request's time
+            "auth_check_share_of_request": (check["keys_on"] - check["keys_off"]) * 1e-6
+            * med["off"] if med["off"] else None,
             "rounds": a.keys_rounds, "legs": legs}
+
+
+def auth_check_us(key_file: Path, n: int = 20000) -> dict:
+    """The access check of one sample request (:func:`service.access.authorize` on its ASGI
+    scope, as the fast path runs it), in this process: keys off (a loopback client) and on
+    (a bearer key of ``key_file``, a file of 100 keys), in microseconds per call."""
+    from service.access import Access, Role, authorize
+    from service.access.keyfile import add_key
+
+    many = key_file.with_name("keys-100.txt")
+    keys = [add_key(many, f"t{i}", Role.writer) for i in range(100)]
+    scope = {"type": "http", "method": "POST", "client": ("127.0.0.1", 50000),
+             "path": "/sessions/s/samples", "headers": [(b"host", b"127.0.0.1"),
+                                                         (b"content-type", b"application/json")]}
+    keyed = {**scope, "headers": [*scope["headers"],
+                                  (b"authorization", f"Bearer {keys[57]}".encode())]}
+    out = {}
+    for mode, access, sc in (("keys_off", Access(), scope), ("keys_on", Access(many), keyed)):
+        authorize(sc, access, Role.writer)  # warm
+        best = float("inf")
+        for _ in range(5):  # the best of five: the check's own cost, not the machine's noise
+            t0 = time.perf_counter()
+            for _ in range(n):
+                authorize(sc, access, Role.writer)
+            best = min(best, (time.perf_counter() - t0) / n)
+        out[mode] = best * 1e6
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -355,7 +398,8 @@ def main(argv: list[str] | None = None) -> dict:
         res = {}
         try:
             if not a.no_http and a.keys == "both":
-                res["http_keys"] = bench_keys(server.url, keyed.url, key, backend, a, label)
+                res["http_keys"] = bench_keys(server.url, keyed.url, key, tmp / "keys.txt",
+                                              backend, a, label)
             elif not a.no_http:
                 print(f"{label}: HTTP with wrk for {a.seconds:g} s (keys {a.keys}) ...",
                       file=sys.stderr)

@@ -438,3 +438,26 @@ def test_metrics_public_and_anonymous_switches(serve, keys):
     assert httpx.get(open_.url + "/healthz", headers=far).status_code == 200
     anyone = serve(EVAP_ZENOH="off", EVAP_ALLOW_ANONYMOUS="1")
     assert httpx.get(anyone.url + "/sessions", headers=far).status_code == 200
+
+
+def test_every_key_of_a_large_file_finds_its_own_entry_and_nothing_else_matches(tmp_path):
+    """The lookup by digest (not a scan): each of 300 keys finds the line it was added as,
+    against the file's own digests recomputed with hashlib; a key one character off, a
+    prefix, and a digest's hex given as a key find nothing; ids find their entries."""
+    import hashlib
+
+    path = tmp_path / "keys.txt"
+    keys = [add_key(path, f"t{i % 7}", (Role.reader, Role.writer, Role.admin)[i % 3])
+            for i in range(300)]
+    ks = KeySet.load(path)
+    lines = [ln.partition("#")[0].split() for ln in path.read_text().splitlines()
+             if ln and not ln.startswith("#")]
+    for key, (tenant, role, hexdigest) in zip(keys, lines, strict=True):
+        e = ks.match(key)
+        assert e is not None and (e.tenant, e.role.name) == (tenant, role)
+        assert e.digest.hex() == hexdigest == hashlib.sha256(key.encode()).hexdigest()
+        assert ks.by_id(hexdigest[:16]) is e
+    k = keys[123]
+    off = k[:-1] + ("A" if k[-1] != "A" else "B")
+    assert ks.match(off) is None and ks.match(k[:-1]) is None and ks.match("") is None
+    assert ks.match(digest(k).hex()) is None and ks.by_id("0" * 16) is None

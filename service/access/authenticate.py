@@ -77,13 +77,14 @@ class Access:
         return True
 
     def _use(self, keys: KeySet) -> None:
-        # one Principal per key, made once: a request looks its principal up
-        self._principals = {e: Principal(e.tenant, e.role, e.role is Role.admin, "key")
+        # one Principal per key, made once: a request looks its principal up by the digest
+        # (a bytes object caches its hash; a frozen dataclass hashes all its fields each time)
+        self._principals = {e.digest: Principal(e.tenant, e.role, e.role is Role.admin, "key")
                             for e in keys.entries}
         self.keys = keys
 
     def principal(self, entry: KeyEntry) -> Principal:
-        return self._principals.get(entry) or Principal(entry.tenant, entry.role,
+        return self._principals.get(entry.digest) or Principal(entry.tenant, entry.role,
                                                         entry.role is Role.admin, "key")
 
     def cookie_for(self, entry: KeyEntry) -> str:
@@ -146,8 +147,8 @@ def authenticate(scope, access: Access) -> Principal:
             return ANONYMOUS
         raise UnauthorizedError(NO_KEYS)
     headers = scope["headers"]
-    has_auth = any(name == b"authorization" for name, _ in headers)
-    if not has_auth and scope.get("method") in _READ_METHODS:
+    if scope.get("method") in _READ_METHODS and not any(name == b"authorization"
+                                                        for name, _ in headers):
         for name, value in headers:
             if name == b"cookie" and (token := _cookie(value)) is not None:
                 key_id = access.cookies.verify(token)

@@ -92,6 +92,8 @@ class KeySet:
     def __init__(self, entries: list[KeyEntry], path: Path | None = None):
         self.entries = entries
         self.path = path
+        self._by_digest = {e.digest: e for e in entries}
+        self._by_id = {e.key_id.encode(): e for e in entries}
 
     @classmethod
     def load(cls, path: Path) -> KeySet:
@@ -115,21 +117,24 @@ class KeySet:
         return len(self.entries)
 
     def match(self, key: str) -> KeyEntry | None:
-        """The entry of ``key``, or None; every digest is compared, in constant time."""
+        """The entry of ``key``, or None.
+
+        Found by its SHA-256 digest in a dict, then the digests compared in constant time.
+        The lookup's timing depends on the digest only, never on the key's characters: what
+        it could tell is how a SHA-256 image of the guess hashes, which says nothing of any
+        key. A scan comparing every digest cost 29 us a request with 100 keys (measured by
+        ``benchmarks.load --keys both``: ``auth_check_us``), growing with the file.
+        """
         d = digest(key)
-        found = None
-        for e in self.entries:
-            if hmac.compare_digest(d, e.digest):
-                found = e
-        return found
+        e = self._by_digest.get(d)
+        return e if e is not None and hmac.compare_digest(d, e.digest) else None
 
     def by_id(self, key_id: str) -> KeyEntry | None:
-        """The entry whose :attr:`KeyEntry.key_id` is ``key_id`` (constant-time compare)."""
-        found = None
-        for e in self.entries:
-            if hmac.compare_digest(key_id.encode(), e.key_id.encode()):
-                found = e
-        return found
+        """The entry whose :attr:`KeyEntry.key_id` is ``key_id`` (found as in :meth:`match`:
+        the cookie's id is no secret, its signature is checked before)."""
+        raw = key_id.encode()
+        e = self._by_id.get(raw)
+        return e if e is not None and hmac.compare_digest(raw, e.key_id.encode()) else None
 
 
 # --- the file operations of ``python -m service.keys`` ------------------------------------

@@ -42,14 +42,24 @@ class SessionRecord:
     extra: dict = field(default_factory=dict)  # room for later fields (kept, not read)
 
 
+# dtype -> its name: ``dtype.name`` is computed anew at each call (about 6 us, measured), and
+# a snapshot round encodes a few arrays per session for a thousand sessions, in a thread that
+# holds the GIL the event loop needs meanwhile.
+_DTYPE_NAMES = {np.dtype(name): name for name in DTYPES}
+_PLAIN = (str, float, int, type(None))  # bool is an int
+
+
 def _pack(value: Any, blobs: list[bytes], offset: list[int]) -> Any:
     """``value`` with every numpy array replaced by a descriptor of its bytes in the blob."""
+    if type(value) in _PLAIN or isinstance(value, bool):
+        return value
     if isinstance(value, np.ndarray):
         a = np.ascontiguousarray(value)
-        if a.dtype.name not in DTYPES:
+        name = _DTYPE_NAMES.get(a.dtype)
+        if name is None:
             raise TypeError(f"cannot store an array of dtype {a.dtype}")
         raw = a.tobytes()
-        desc = {"$a": [a.dtype.name, list(a.shape), offset[0], len(raw)]}
+        desc = {"$a": [name, list(a.shape), offset[0], len(raw)]}
         blobs.append(raw)
         offset[0] += len(raw)
         return desc
