@@ -194,7 +194,18 @@ def _keys_optional(document: dict) -> dict:
 
 def _install_docs(app: FastAPI) -> None:
     """``/openapi.json``, ``/docs`` and ``/redoc``: FastAPI's, behind a reader's access (a key,
-    or the dashboard's cookie in a browser)."""
+    or the dashboard's cookie in a browser); the document with the request bodies' schemas
+    among its components (:func:`service.routers.sessions.body_schemas`)."""
+    made = app.openapi
+
+    def document() -> dict:
+        if app.openapi_schema is None:
+            doc = made()
+            doc.setdefault("components", {}).setdefault("schemas", {}).update(
+                sessions.body_schemas())
+        return app.openapi_schema
+
+    app.openapi = document
 
     keyless: list[dict] = []  # the document as a service without keys answers it, once made
 

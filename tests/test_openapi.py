@@ -110,6 +110,19 @@ def test_operation_ids_security_and_auth_errors_are_declared(keyed):
             {"$ref": "#/components/schemas/ErrorOut"}
         assert "WWW-Authenticate" in r401["headers"], name
         assert ("403" in op["responses"]) == ((method, path) in WRITES), name
+    # Request bodies by reference to named schemas: a generated client's classes are then
+    # SessionCreate, Sample, SampleBatch (openapi-python-client 0.29, tried: inline bodies
+    # made CreateSessionSessionCreate and PostSamplesSampleBatch).
+    schemas = doc["components"]["schemas"]
+    body = {name: doc["paths"][p][m].get("requestBody", {}).get("content", {})
+            .get("application/json", {}).get("schema") for (m, p), name in OPERATION_IDS.items()}
+    assert body["create_session"] == {"$ref": "#/components/schemas/SessionCreate"}
+    assert body["post_samples"] == {"oneOf": [{"$ref": "#/components/schemas/Sample"},
+                                              {"$ref": "#/components/schemas/SampleBatch"}]}
+    assert schemas["SampleBatch"]["properties"]["samples"]["items"] == \
+        {"$ref": "#/components/schemas/Sample"}
+    assert schemas["Sample"]["required"] == ["u", "y"]
+    assert set(schemas["SessionCreate"]["properties"]) == {"backend", "params", "session_id"}
 
 
 @pytest.mark.parametrize(("keys", "seed"), [(False, 1), (True, 1), (True, 2)],

@@ -69,10 +69,15 @@ SamplesBody = Annotated[
 _CREATE = TypeAdapter(SessionCreate)
 
 
+def _ref(name: str) -> dict:
+    """A body's schema by reference (see :func:`body_schemas`)."""
+    return {"$ref": f"#/components/schemas/{name}"}
+
+
 @router.post("", status_code=201, response_model=SessionOut, responses=_CREATE_ERRORS,
              operation_id="create_session",
              openapi_extra={"requestBody": {"required": False, "content": {
-                 "application/json": {"schema": SessionCreate.model_json_schema()}}}})
+                 "application/json": {"schema": _ref("SessionCreate")}}}})
 async def create_session(request: Request, store: StoreDep, who: WriterDep) -> JSONResponse:
     """Open a session on a backend (``meta_filter``, ``ekf``, ``ekf_augmented``). With keys,
     its id is ``<tenant>.<session_id>`` (the caller's tenant; ``<tenant>.<uuid4 hex>``
@@ -113,20 +118,22 @@ async def delete_session(session_id: str, store: StoreDep, who: WriterDep) -> Re
 _SAMPLES = TypeAdapter(SamplesBody)
 
 
-def _samples_schema() -> dict:
-    """The body's JSON schema, inline (the route reads the raw body, so FastAPI does not put
-    ``Sample`` into the document's components for a reference to resolve)."""
-    sample = Sample.model_json_schema()
-    batch = SampleBatch.model_json_schema()
-    batch.pop("$defs")
-    batch["properties"]["samples"]["items"] = sample
-    return {"oneOf": [sample, batch]}
+def body_schemas() -> dict[str, dict]:
+    """The request bodies' JSON schemas, for the document's components: the routes read the
+    raw body, so FastAPI does not put them there itself, and an inline body would make a
+    generated client name its class after the operation (``PostSamplesSampleBatch``)."""
+    ref = "#/components/schemas/{model}"
+    batch = SampleBatch.model_json_schema(ref_template=ref)
+    batch.pop("$defs", None)
+    return {"SessionCreate": SessionCreate.model_json_schema(ref_template=ref),
+            "Sample": Sample.model_json_schema(ref_template=ref), "SampleBatch": batch}
 
 
 @router.post("/{session_id}/samples", response_model=EstimateOut | EstimatesOut,
              responses=_SAMPLE_ERRORS, operation_id="post_samples",
              openapi_extra={"requestBody": {"required": True, "content": {
-                 "application/json": {"schema": _samples_schema()}}}})
+                 "application/json": {"schema": {"oneOf": [_ref("Sample"),
+                                                           _ref("SampleBatch")]}}}}})
 async def post_samples(session_id: str, request: Request, who: WriterDep) -> JSONResponse:
     """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
     ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied.
