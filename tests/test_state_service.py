@@ -6,6 +6,8 @@ a state directory that is read-only or full is reported with what to do."""
 from __future__ import annotations
 
 import contextlib
+import json
+import os
 import shutil
 import signal
 import sqlite3
@@ -347,6 +349,106 @@ def test_model_swap_under_load(tmp_path, models):
                                    [e.x_hat for e in ref[1:]], rtol=META_RTOL, atol=0)
         np.testing.assert_allclose([got[k]["x_std"] for k in range(k0 + 1, T)],
                                    [e.x_std for e in ref[1:]], rtol=META_RTOL, atol=0)
+
+
+def test_sigterm_mid_stream_over_zenoh_publishes_every_sample_it_applied(tmp_path):
+    """The Zenoh side of the drain: samples stream in over Zenoh when SIGTERM comes. The
+    service stops taking them (the subscriber goes), applies what its inbox held, publishes
+    every estimate and writes its final snapshot: each session's estimates arrive as
+    k = 0, 1, ... with no gap, and after a restart on the same state file each session is at
+    the k of its last estimate received (nothing applied without its estimate published)."""
+    import zenoh
+
+    S, T = 8, 400
+    data = experiments(S, T, seed=57)
+    state = f"sqlite:///{tmp_path / 'drain.sqlite'}"
+    srv = start_server(tmp_path, EVAP_STATE=state)
+    got: dict[str, list[int]] = {f"zdrain-{i}": [] for i in range(S)}
+    with zenoh_peer(srv, "evap/*/x_hat") as (z, inbox):
+        def publish():
+            pubs = [z.declare_publisher(f"evap/zdrain-{i}/samples",
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+                    for i in range(S)]
+            for k in range(T):  # paced (about 2 s in all): still sending when SIGTERM comes
+                for i, pub in enumerate(pubs):
+                    pub.put(json.dumps({"u": data["u"][i, k].tolist(),
+                                        "y": data["y"][i, k].tolist()}))
+                time.sleep(0.005)
+        sender = threading.Thread(target=publish)
+        sender.start()
+        first = take(inbox, 200, lambda m: m[0].startswith("evap/zdrain-"), 60, "estimates")
+        srv.proc.send_signal(signal.SIGTERM)  # mid-stream: the sender is still putting
+        srv.proc.wait(60)  # -15: uvicorn raises the signal again once it has shut down
+        sender.join(60)
+        time.sleep(1.0)  # not a synchronisation: the last publications are in flight
+        for key, m in first + [inbox.get() for _ in range(inbox.qsize())]:
+            got[key.split("/")[1]].append(m["k"])
+    print({sid: len(ks) for sid, ks in got.items()}, f"of {T} each")
+    again = start_server(tmp_path, EVAP_STATE=state)
+    try:
+        # the drain finished within EVAP_DRAIN_S: the last snapshot was marked a clean stop
+        assert httpx.get(f"{again.url}/readyz").json()["state"]["clean_start"] is True
+        for sid, ks in got.items():
+            assert ks == list(range(len(ks))), f"{sid}: {ks[:5]}...{ks[-5:]}"
+            r = httpx.get(f"{again.url}/sessions/{sid}")
+            if not ks:
+                assert r.status_code == 404  # none of its samples was taken
+                continue
+            assert r.json()["k"] == ks[-1], sid
+    finally:
+        again.stop()
+    assert sum(map(len, got.values())) < S * T  # the stop did come mid-stream
+
+
+def test_sighup_swaps_to_the_changed_model_file_and_refuses_a_broken_one(tmp_path, models):
+    """SIGHUP re-reads EVAP_MODEL's file (what an operator does after copying a new model
+    in place): a broken file is refused (counted, logged, nothing changes), a good one is
+    swapped to, and the estimates after it are the new model's on each session's window."""
+    B, N1, N2 = 4, 30, 20
+    data = experiments(B, N1 + N2, seed=53)
+    path = tmp_path / "model.pt"
+    shutil.copyfile(models["a"], path)
+    srv = start_server(tmp_path, EVAP_ZENOH="off", EVAP_MODEL=str(path), EVAP_STATE="off")
+    w = np.concatenate([data["u"], data["y"]], axis=2)
+
+    def post(c, sid, i, ks):
+        return [c.post(f"/sessions/{sid}/samples", json={"u": w[i, k, :2].tolist(),
+                                                          "y": w[i, k, 2:].tolist()}).json()
+                for k in ks]
+
+    def swaps(c, outcome):
+        return metric(c.get("/metrics").text, f'evap_model_swaps_total{{outcome="{outcome}"}}')
+
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60.0) as c:
+            sessions = _sessions(c, data, B, ("meta_filter",))
+            for sid, i, _ in sessions:
+                post(c, sid, i, range(N1))
+            digest_a = c.get("/readyz").json()["model"]["digest"]
+            (tmp_path / "next.pt").write_bytes(models["b"].read_bytes()[:5000])  # truncated
+            os.replace(tmp_path / "next.pt", path)
+            srv.proc.send_signal(signal.SIGHUP)
+            wait_for(lambda: swaps(c, "refused") == 1, 30, "the broken file to be refused")
+            assert "SIGHUP: model not swapped" in srv.log()
+            assert c.get("/readyz").json()["model"]["digest"] == digest_a
+            shutil.copyfile(models["b"], tmp_path / "next.pt")
+            os.replace(tmp_path / "next.pt", path)
+            srv.proc.send_signal(signal.SIGHUP)
+            wait_for(lambda: swaps(c, "swapped") == 1, 30, "the swap")
+            assert c.get("/readyz").json()["model"]["digest"] == file_digest(models["b"])
+            got = {sid: post(c, sid, i, range(N1, N1 + N2)) for sid, i, _ in sessions}
+    finally:
+        srv.stop()
+    engine = MetaFilterEngine(models["b"])
+    for sid, i, _ in sessions:
+        assert [e["k"] for e in got[sid]] == list(range(N1, N1 + N2))
+        st = engine.open()
+        engine.restore([st], w[i:i + 1, :N1])
+        ref = [engine.step_many([st], w[i, k:k + 1, :2], w[i, k:k + 1, 2:])[0]
+               for k in range(N1, N1 + N2)]
+        engine.close(st)
+        np.testing.assert_allclose([e["x_hat"] for e in got[sid]], [e.x_hat for e in ref],
+                                   rtol=META_RTOL, atol=0)
 
 
 # --- a state directory that cannot be written ------------------------------------------
