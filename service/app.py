@@ -8,8 +8,11 @@ session store and its micro-batchers,
 the Zenoh bridge and the event hub (the store's estimate listeners: each estimate fans out
 once, to Zenoh and to the ``/sessions/{id}/events`` readers), the idle-eviction task, the
 restore of the stored sessions (in the background: /readyz says when it is done) and the
-periodic snapshots. Shutdown: the drain (:mod:`service.lifecycle`; already done after
-SIGTERM), the final snapshot, then the rest in reverse order.
+periodic snapshots; with ``EVAP_REPLICA_ID`` (SPEC 9, docs/cluster.md) the bridge runs on
+a Zenoh client session to the router and the replica joins (:mod:`service.cluster.replica`;
+this composition root is the one module of the core's that imports the cluster).
+Shutdown: the drain (:mod:`service.lifecycle`; already done after SIGTERM), the final
+snapshot (a replica: then its tokens go), then the rest in reverse order.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from fastapi.responses import HTMLResponse, JSONResponse
 
 from service.access import Access, KeysFileError
 from service.backends import Backends, ModelRejectedError
+from service.cluster.membership import ClusterError
+from service.cluster.replica import start_replica
 from service.events import EventHub
 from service.fastpath import SamplesFastPath
 from service.http_errors import install_handlers
@@ -59,7 +64,7 @@ async def _open_state(s: Settings, store: SessionStore, metrics: Metrics):
             log.warning("EVAP_STATE=off: sessions do not survive a restart")
             return None, None
         snapshotter = Snapshotter(state, store, metrics, s.snapshot_s)
-        opened = await snapshotter.open()
+        opened = await snapshotter.open(load=s.replica_id is None)
         problems = store.check_records(opened.records)
         if problems:
             raise StateFileError(
@@ -136,12 +141,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if snapshotter is not None:
             restoring = loop.create_task(_restore(store, snapshotter, opened, metrics))
             snapshotter.start()
-        if bridge is not None:
+        replica = None
+        if s.replica_id is not None:  # SPEC 9: the join stops the start if it is refused
+            try:
+                replica = await start_replica(s, store, bridge, snapshotter, metrics)
+            except ClusterError as exc:
+                log.error("cannot start replica %s: %s", s.replica_id, exc)
+                await snapshotter.close(clean=False)
+                raise SystemExit(f"cannot start: {exc}") from None
+        elif bridge is not None:
             await bridge.start(store)
         evictor = loop.create_task(_evict_forever(store, min(1.0, s.idle_timeout_s / 4)))
         app.state.settings, app.state.metrics, app.state.backends = s, metrics, backends
         app.state.store, app.state.bridge, app.state.events = store, bridge, hub
         app.state.lifecycle, app.state.snapshotter = lifecycle, snapshotter
+        app.state.replica, app.state.placement = replica, store.placement
         try:
             yield
         finally:
@@ -151,8 +165,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if restoring is not None and not restoring.done():
                 restoring.cancel()  # the sessions not restored yet keep their records
                 await asyncio.gather(restoring, return_exceptions=True)
+            if replica is not None:  # no handoff while the final snapshot is taken
+                await replica.stop_moving(released=drained)
             if snapshotter is not None:
                 await snapshotter.close(clean=drained)
+            if replica is not None:  # after it: the others take the sessions from it
+                await replica.close()
             hub.end_all()
             if bridge is not None:
                 await bridge.close()

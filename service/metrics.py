@@ -36,6 +36,21 @@ class Metrics:
         self.zenoh_dropped = Counter("evap_zenoh_dropped",
                                      "Zenoh messages dropped (malformed, refused, failed)",
                                      ["reason"], registry=r)
+        self.zenoh_foreign = Counter(
+            "evap_zenoh_foreign", "replicas: Zenoh samples of sessions another replica owns "
+            "(kept in the ring of foreign samples, not applied here)", registry=r)
+        self.cluster_fenced = Counter(
+            "evap_cluster_fenced", "replicas: sessions whose snapshot the state store refused "
+            "(another replica took them over)", registry=r)
+        self.cluster_two_owners = Counter(
+            "evap_cluster_two_owners", "replicas: times a session was seen with two owner "
+            "tokens", registry=r)
+        self.cluster_handoffs = Counter(
+            "evap_cluster_handoffs", "replicas: sessions handed over or taken over",
+            ["direction"], registry=r)
+        self.cluster_replayed = Counter(
+            "evap_cluster_replayed", "replicas: kept foreign samples applied after a take-over",
+            registry=r)
         self.zenoh_published = Counter("evap_zenoh_published", "Zenoh messages published",
                                        ["topic"], registry=r)
         self.outside_support = Counter(

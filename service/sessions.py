@@ -50,6 +50,7 @@ from service.errors import (
 )
 from service.filters.base import Estimate
 from service.metrics import Metrics
+from service.placement import LocalPlacement, Placement
 from service.settings import Settings
 from service.state.record import SessionRecord
 
@@ -157,6 +158,11 @@ class Session:
     version: int = 0  # commits so far in this process: a snapshot is due when it changed
     restored: dict | None = None  # restored from a snapshot: at_k, snapshot_at, clean, ...
     notice_due: bool = False  # after a crash: say so on evap/<id>/error before the next one
+    # The router's stamp (ntp64, router id) of the last Zenoh sample applied, when replicated:
+    # a replica taking the session over applies only the samples stamped after it.
+    stamp: tuple[int, str] | None = None
+    handed_over: bool = False  # removed because another replica owns it now (record kept)
+    released: bool = False  # its next snapshot hands it over (the record says so)
 
     @property
     def pending(self) -> int:
@@ -186,7 +192,9 @@ class Session:
             filter=self.backend.snapshot(self.filter), snapshot_at=now,
             model_digest=None if model is None else model["digest"],
             # the owner, as service.access.tenancy reads it off the id (its first chunk)
-            tenant=self.id.partition(".")[0] if "." in self.id else None)
+            tenant=self.id.partition(".")[0] if "." in self.id else None,
+            extra={**({} if self.stamp is None else {"stamp": list(self.stamp)}),
+                   **({"released": True} if self.released else {})})
 
     def describe(self) -> dict:
         out = {"session_id": self.id, "backend": self.backend.name,
@@ -261,6 +269,7 @@ class SessionStore:
         self.batchers = {b.name: MicroBatcher(b, metrics, self._estimated)
                          for b in backends.all()}
         self._closing = False
+        self.placement: Placement = LocalPlacement()  # who owns a session (SPEC 9)
         self._retry_after: int | None = None  # set while draining
         self.restore_progress = {"total": 0, "restored": 0, "unavailable": 0, "failed": 0}
 
@@ -436,6 +445,9 @@ class SessionStore:
                         Ring.from_array(b.n_ctx or DEFAULT_WINDOW, rec.ring),
                         created_at=rec.created_at, last_seen_at=rec.last_seen_at, k=rec.k,
                         n_outside_support=rec.n_outside_support)
+            stamp = rec.extra.get("stamp") if isinstance(rec.extra, dict) else None
+            if isinstance(stamp, list) and len(stamp) == 2:
+                s.stamp = (int(stamp[0]), str(stamp[1]))
             if rec.last is not None:
                 s.last = Estimate(int(rec.last["k"]), rec.last["x_hat"], rec.last["x_std"],
                                   rec.last["in_support"])
@@ -517,6 +529,13 @@ class SessionStore:
     # --- deletion and eviction ----------------------------------------------------------
     def delete(self, sid: str, scope: str | None = None) -> None:
         self._remove(self.get(sid, scope), "deleted")
+
+    def hand_over(self, s: Session, to: str) -> None:
+        """Let ``s`` go to the replica ``to`` (it owns it now): closed here, its record kept
+        in the state store for its new owner; queued samples fail as after a shutdown."""
+        s.handed_over = True
+        self._remove(s, f"handed over to replica {to}",
+                     ShuttingDownError(f"session {s.id!r} moved to replica {to}: retry"))
 
     def _remove(self, s: Session, why: str, err: EvapError | None = None) -> None:
         if s.closed:

@@ -103,6 +103,18 @@ class Settings(BaseSettings):
     drain_s: float = Field(
         10.0, gt=0, description="SIGTERM: stop intake, apply and publish what is queued, "
         "snapshot and exit within this long [s]")
+    replica_id: str | None = Field(
+        None, description="run as one replica of several behind a Zenoh router (SPEC 9; "
+        "docs/cluster.md): this process's id (letters, digits, '-', '_'; unique among the live "
+        "replicas). Set: needs EVAP_ZENOH_MODE=client, EVAP_ZENOH_CONNECT=<router> and a shared "
+        "EVAP_STATE=redis://...; unset: one process, every session local")
+    foreign_ring: int = Field(
+        100_000, ge=1, description="replicas: Zenoh samples of sessions owned elsewhere kept "
+        "(the newest) so that a replica taking a session over applies those its previous owner "
+        "had not; it should cover EVAP_SNAPSHOT_S plus the lease at the cluster's sample rate")
+    handoff_wait_s: float = Field(
+        10.0, gt=0, description="replicas: how long a new owner waits for the previous owner "
+        "to release a session (its owner token to go) before it takes it anyway")
     state_reset: bool = Field(
         False, description="a state file that cannot be read (damaged, newer schema) is moved "
         "aside (renamed) and the service starts without its sessions; unset, such a file stops "
@@ -118,6 +130,27 @@ class Settings(BaseSettings):
         if self.zenoh_users is not None and self.zenoh and self.zenoh_mode != "router":
             raise ValueError("EVAP_ZENOH_USERS needs EVAP_ZENOH_MODE=router: plants connect to "
                              "the service in client mode and its access control applies there")
+        return self
+
+    @model_validator(mode="after")
+    def _replicas_need_a_router_and_redis(self) -> Settings:
+        if self.replica_id is None:
+            return self
+        wrong = []
+        if not self.zenoh:
+            wrong.append("EVAP_ZENOH=on (replicas meet over Zenoh)")
+        if self.zenoh_mode != "client":
+            wrong.append("EVAP_ZENOH_MODE=client (replicas connect to a router: "
+                         "python -m service.router --listen tcp/127.0.0.1:7447)")
+        if not self.connect_endpoints:
+            wrong.append("EVAP_ZENOH_CONNECT=<the router's endpoint>, e.g. tcp/127.0.0.1:7447")
+        if not self.state.startswith("redis://"):
+            wrong.append("EVAP_STATE=redis://HOST:PORT/DB (a state store the replicas share)")
+        if self.zenoh_users is not None:
+            wrong.append("no EVAP_ZENOH_USERS (users and access control belong in the router's "
+                         "--config)")
+        if wrong:
+            raise ValueError(f"EVAP_REPLICA_ID={self.replica_id!r} needs " + "; ".join(wrong))
         return self
 
     @property

@@ -9,6 +9,14 @@
   (``evap_zenoh_dropped_total{reason}``) and a JSON ``{session_id, error, detail}`` on
   ``evap/<session_id>/error``; it never changes the session.
 
+Replicas (SPEC 9, ``EVAP_REPLICA_ID``): with a :class:`~service.placement.Placement` set, the
+Zenoh thread reads the session id off the key and, before decoding anything, keeps a sample
+of a session this replica does not own in the bounded ring of foreign samples
+(``evap_zenoh_foreign_total``) with the router's stamp; so does the loop for a session being
+handed over (:attr:`ZenohBridge.held`). A replica taking a session over replays from the ring
+the samples stamped after the snapshot it loaded (:meth:`ZenohBridge.replay`). Estimates then
+carry ``replica`` and ``epoch``.
+
 The subscriber callback runs on a Zenoh thread: it copies the key and payload into a bounded
 inbox and, once per burst, wakes the event loop with ``loop.call_soon_threadsafe``; it never
 blocks and never calls Zenoh. The loop drains the inbox in arrival order.
@@ -27,7 +35,9 @@ import contextlib
 import functools
 import json
 import logging
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -45,6 +55,7 @@ from service.errors import (
     validation_message,
 )
 from service.filters.base import Estimate
+from service.placement import Placement
 from service.schemas import Sample, SampleBatch
 from service.settings import Settings
 from service.zenoh.access import acl_config, read_users
@@ -97,8 +108,35 @@ def parse_payload(data: bytes) -> tuple[np.ndarray, np.ndarray]:
     return np.array([s.u for s in samples]), np.array([s.y for s in samples])
 
 
+Stamp = tuple[int, str]  # the router's hybrid-logical-clock time (ntp64) and its id
+
+
+def stamp_of(sample: zenoh.Sample) -> Stamp | None:
+    ts = sample.timestamp
+    # str() of the NTP64 is its raw 64-bit value (seconds << 32 | fraction, the HLC's
+    # counter in the low bits); as_nanos() would round stamps of one nanosecond together
+    return None if ts is None else (int(str(ts.get_time_as_ntp64())), str(ts.get_id()))
+
+
+class Stamped(Reported):
+    """A Zenoh job's outcome that, once every sample of it is applied, records its stamp on
+    the session (in the same loop step as the commits, so a snapshot sees both together)."""
+
+    __slots__ = ("_session", "_stamp")
+
+    def __init__(self, on_error, session: Session, stamp: Stamp):
+        super().__init__(on_error)
+        self._session, self._stamp = session, stamp
+
+    def set_result(self, result) -> None:
+        self._done = True
+        self._session.stamp = self._stamp
+
+
 def restored_detail(s: Session) -> str:
     r = s.restored
+    if "detail" in r:  # a replica's take-over says what it replayed
+        return r["detail"]
     when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(r["snapshot_at"]))
     return (f"the service stopped without a final snapshot; this session was restored as of "
             f"k={r['at_k']} (its snapshot of {when}): samples sent after k={r['at_k']} and "
@@ -117,7 +155,15 @@ class ZenohBridge:
         self._sub = None
         self._store: SessionStore | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._inbox: collections.deque[tuple[str, bytes, Stamp | None]] = collections.deque()
+        # Replicas only (None: one process, every session local).
+        self.placement: Placement | None = None
+        self.held: set[str] = set()  # local sessions whose samples go to the ring (handoff)
+        # A local session not open here: may its sample create it? (no: held for a take-over)
+        self.admit: Callable[[str], bool] | None = None
+        self._foreign: collections.deque[tuple[str, Stamp | None, bytes]] = \
+            collections.deque(maxlen=settings.foreign_ring)
+        self._foreign_lock = threading.Lock()
         self._drain_due = False
         self._lend_due = False  # a lend to the publisher thread is scheduled
 
@@ -125,16 +171,20 @@ class ZenohBridge:
     def up(self) -> bool:
         return self.session is not None and self.error is None
 
-    async def start(self, store: SessionStore) -> None:
-        """Open the Zenoh session and subscribe; on failure log it and stay down (HTTP runs)."""
+    async def start(self, store: SessionStore, session: zenoh.Session | None = None) -> None:
+        """Open the Zenoh session (or use ``session``, a replica's, opened by the cluster)
+        and subscribe; on failure log it and stay down (HTTP runs)."""
         self._store, self._loop = store, asyncio.get_running_loop()
-        conf = build_config(self.settings)  # the app checked the users file before
-        try:
-            self.session = await asyncio.to_thread(zenoh.open, conf)
-        except Exception as exc:  # e.g. the listen port is taken: say so in /readyz
-            self.error = f"cannot open Zenoh session: {exc}"
-            log.error("%s", self.error)
-            return
+        if session is not None:
+            self.session = session
+        else:
+            conf = build_config(self.settings)  # the app checked the users file before
+            try:
+                self.session = await asyncio.to_thread(zenoh.open, conf)
+            except Exception as exc:  # e.g. the listen port is taken: say so in /readyz
+                self.error = f"cannot open Zenoh session: {exc}"
+                log.error("%s", self.error)
+                return
         self.publications = Publications(self.session, self.metrics, self.settings.zenoh_queue)
         self.publications.start()
         self._sub = self.session.declare_subscriber(SAMPLES_KEY, self._on_sample)
@@ -173,12 +223,20 @@ class ZenohBridge:
     # --- Zenoh thread -------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Copy the message into the inbox; wake the loop only if it is not already due to
-        drain it (one wake-up per burst, not per message)."""
+        drain it (one wake-up per burst, not per message). A replica keeps a foreign
+        session's sample in the ring instead, by its key, before decoding anything."""
+        key = str(sample.key_expr)  # "evap/<id>/samples"
+        placement = self.placement
+        if placement is not None:
+            sid = key.split("/")[1]
+            if not placement.is_local(sid):  # a view is replaced whole: safe from this thread
+                self.keep_foreign(sid, stamp_of(sample), sample.payload.to_bytes())
+                return
         if len(self._inbox) >= self.settings.zenoh_queue:  # bounded, even if the loop stalls
-            key = str(sample.key_expr)  # "evap/<id>/samples"
             self.publications.lost(key.split("/")[1], "inbox_full")  # counted and reported
             return
-        self._inbox.append((str(sample.key_expr), sample.payload.to_bytes()))
+        self._inbox.append((key, sample.payload.to_bytes(),
+                            stamp_of(sample) if placement is not None else None))
         if not self._drain_due:
             self._drain_due = True
             # RuntimeError: the loop is closed, the service is shutting down.
@@ -201,15 +259,58 @@ class ZenohBridge:
             self._drain_due = True
             self._loop.call_soon(self._drain)
 
-    def _handle(self, key: str, payload: bytes) -> None:
+    def _handle(self, key: str, payload: bytes, stamp: Stamp | None = None) -> None:
         sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk
+        p = self.placement
+        if p is not None:
+            if not p.is_local(sid):  # the view changed while it waited in the inbox
+                self.keep_foreign(sid, stamp, payload)
+                return
+            if sid in self.held or (self.admit is not None and self._store.find(sid) is None
+                                    and not self.admit(sid)):
+                self.keep_foreign(sid, stamp, payload, foreign=False)  # being taken over
+                return
+        self._apply(sid, payload, stamp)
+
+    def _apply(self, sid: str, payload: bytes, stamp: Stamp | None) -> None:
         try:
             U, Y = parse_payload(payload)
             s = self._store.get_or_create(sid)
             # Nobody awaits a Zenoh job: a failure is reported as it happens.
-            self._store.submit(s, U, Y, "zenoh", Reported(functools.partial(self._failed, sid)))
+            failed = functools.partial(self._failed, sid)
+            self._store.submit(s, U, Y, "zenoh",
+                               Reported(failed) if stamp is None else Stamped(failed, s, stamp))
         except EvapError as err:
             self._drop(sid, err)
+
+    # --- replicas: the ring of foreign samples ------------------------------------------
+    def keep_foreign(self, sid: str, stamp: Stamp | None, payload: bytes,
+                     foreign: bool = True) -> None:
+        """Any thread: keep a sample this replica does not apply now (the newest
+        ``EVAP_FOREIGN_RING`` are kept); counted if another replica owns its session."""
+        with self._foreign_lock:
+            self._foreign.append((sid, stamp, payload))
+        if foreign:
+            self.metrics.zenoh_foreign.inc()
+
+    def replay(self, sid: str, after: Stamp | None) -> int:
+        """Event loop, once ``sid`` is this replica's (restored or new): apply, in the
+        router's order, the kept samples of ``sid`` stamped after ``after`` (None: all);
+        returns how many. Samples without a stamp cannot be placed and are not replayed."""
+        with self._foreign_lock:
+            mine = [(st, p) for s, st, p in self._foreign if s == sid and st is not None]
+        mine.sort(key=lambda e: e[0])
+        n = 0
+        for st, payload in mine:
+            if after is None or st > after:
+                self._apply(sid, payload, st)
+                n += 1
+        return n
+
+    def oldest_foreign(self) -> Stamp | None:
+        """The stamp of the oldest sample the ring still holds (what it covers from)."""
+        with self._foreign_lock:
+            return next((st for _, st, _ in self._foreign if st is not None), None)
 
     def _failed(self, sid: str, exc: BaseException) -> None:
         self._drop(sid, exc if isinstance(exc, EvapError) else EvapError(str(exc)))
@@ -234,7 +335,9 @@ class ZenohBridge:
                 s.notice_due = False
                 self.publications.error(s.id, s, "restored", restored_detail(s),
                                         k=s.restored["at_k"])
-            self.publications.estimate(s, est)
+            p = self.placement
+            self.publications.estimate(
+                s, est, None if p is None else {"replica": p.replica_id, "epoch": p.epoch})
             if not self._lend_due:
                 self._lend_due = True
                 self._loop.call_soon(self._lend)

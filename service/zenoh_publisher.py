@@ -85,9 +85,11 @@ LOSSES = {
 }
 
 
-def x_hat_payload(sid: str, est: Estimate, backend: str) -> str:
-    # the one builder of the estimate's JSON, shared with /sessions/{id}/events
-    return json.dumps(estimate_payload(sid, backend, est))
+def x_hat_payload(sid: str, est: Estimate, backend: str, extra: dict | None = None) -> str:
+    # the one builder of the estimate's JSON, shared with /sessions/{id}/events; a replica
+    # adds its id and epoch (SPEC 9)
+    body = estimate_payload(sid, backend, est)
+    return json.dumps(body if extra is None else {**body, **extra})
 
 
 class Publications:
@@ -126,8 +128,9 @@ class Publications:
         return len(self._pubs)
 
     # --- any thread -----------------------------------------------------------------------
-    def estimate(self, s: Session, est: Estimate) -> None:
-        self._enqueue(f"evap/{s.id}/x_hat", s, (s.id, est, s.backend.name), "x_hat", est.k)
+    def estimate(self, s: Session, est: Estimate, extra: dict | None = None) -> None:
+        self._enqueue(f"evap/{s.id}/x_hat", s, (s.id, est, s.backend.name, extra), "x_hat",
+                      est.k)
 
     def error(self, sid: str, owner: Session | None, kind: str, detail: str,
               **extra) -> None:

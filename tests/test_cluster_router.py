@@ -82,7 +82,9 @@ def imports_of(path) -> set[str]:
 
 
 def test_the_core_never_imports_the_cluster():
-    entries = {"router.py"}  # the thin entry of the router is not the core
+    # The thin entry of the router is not the core, nor the app: the composition root wires
+    # the cluster when EVAP_REPLICA_ID is set (service.cluster.replica).
+    entries = {"router.py", "app.py"}
     core = [p for p in (ROOT / "service").rglob("*.py")
             if "cluster" not in p.parts and p.name not in entries]
     assert core

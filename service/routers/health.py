@@ -60,6 +60,9 @@ class Readiness(BaseModel):
     backends: list[str]
     sessions: int | None = Field(description="open sessions (null when keys are configured)")
     state: StateStatus
+    cluster: dict | None = Field(
+        None, description="replicas (EVAP_REPLICA_ID): this replica's id, epoch, the live "
+        "members, the sessions it owns and is taking over; null for one process")
 
 
 _READINESS = {"model": Readiness}
@@ -85,12 +88,17 @@ async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
         model.update(path=backends.model["path"], digest=backends.model["digest"],
                      training=backends.model["training"])
     state = _state(request, store)
+    replica = getattr(request.app.state, "replica", None)
+    cluster = None if replica is None else replica.status()
     ready = backends.model_loaded and (not settings.zenoh or zenoh["up"]) \
-        and state["remaining"] == 0 and not state["draining"]
+        and state["remaining"] == 0 and not state["draining"] \
+        and (cluster is None or cluster["ready"])
     body = {"ready": ready, "model": model, "zenoh": zenoh,
             "backends": [b.name for b in backends.all()],
             "sessions": len(store) if request.app.state.access.keys is None else None,
             "state": state}
+    if cluster is not None:
+        body["cluster"] = cluster
     return JSONResponse(body, status_code=200 if ready else 503)
 
 

@@ -257,6 +257,10 @@ class RedisStore:
         self.claim(ids)
         return self.load(ids)
 
+    def stored_ids(self) -> set[str]:
+        """The ids of the sessions the store holds a record of."""
+        return {s.decode() for s in self._client.smembers(INDEX)}
+
     def generation(self, session_id: str) -> int:
         """The generation this store holds for a session (0: never claimed)."""
         with self._lock:

@@ -54,8 +54,11 @@ class Snapshotter:
     async def _in_thread(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self._thread, fn, *args)
 
-    async def open(self) -> Opened:
-        opened = await self._in_thread(self.store.open)
+    async def open(self, load: bool = True) -> Opened:
+        """Open the store; ``load=False`` (a replica, whose sessions come by take-overs):
+        check it only (a Redis store)."""
+        opened = await self._in_thread(self.store.open) if load else \
+            await self._in_thread(self.store.open, False)
         self.clean_start = opened.clean
         return opened
 
@@ -77,16 +80,17 @@ class Snapshotter:
 
     def _closed(self, s: Session) -> None:
         self._saved.pop(s, None)
-        if not self.sessions.closing:
+        if not self.sessions.closing and not s.handed_over:
             self._deleted.add(s.id)
 
-    async def snapshot(self, everything: bool = False, clean: bool = False) -> int:
+    async def snapshot(self, everything: bool = False, clean: bool = False,
+                       only: set[str] | None = None) -> int:
         """One round: copy the due sessions (changed since their last write; ``everything``:
-        all), write them and the deletions in one transaction. Returns the sessions written
-        (0 if the write failed)."""
+        all; ``only``: these ids, changed or not), write them and the deletions in one
+        transaction. Returns the sessions written (0 if the write failed)."""
         async with self._lock:
             t0 = time.perf_counter()
-            records, versions = await self._copy(everything)
+            records, versions = await self._copy(everything, only)
             deleted = sorted(self._deleted)
             self._deleted.clear()
             t_copy = time.perf_counter() - t0
@@ -116,10 +120,11 @@ class Snapshotter:
             self.metrics.snapshot_copy_seconds.observe(t_copy)
             return len(records)
 
-    async def _copy(self, everything: bool):
+    async def _copy(self, everything: bool, only: set[str] | None = None):
         due = [s for s in list(self.sessions.values())
                if s.filter is not None and not s.closed
-               and (everything or self._saved.get(s) != s.version)]
+               and (s.id in only if only is not None
+                    else everything or self._saved.get(s) != s.version)]
         records, versions, held = [], [], {}
         now = time.time()
         for i, s in enumerate(due):
