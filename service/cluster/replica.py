@@ -362,7 +362,11 @@ async def start_replica(settings: Settings, sessions: SessionStore, bridge: Zeno
         else None
     conf = client_config(settings.connect_endpoints, base)
     session = await asyncio.to_thread(open_client, conf, settings.connect_endpoints)
-    replica = Replica(settings, session, sessions, bridge, snapshotter, state, metrics)
+    try:
+        replica = Replica(settings, session, sessions, bridge, snapshotter, state, metrics)
+    except BaseException:  # an invalid id
+        await asyncio.to_thread(session.close)
+        raise
     await bridge.start(sessions, session=session)
     try:
         await replica.start()

@@ -1,0 +1,424 @@
+"""Replicas of the service behind a real router (SPEC 9): ``python -m service.router``, a real
+``redis-server`` shared as the state store, uvicorn replicas with ``EVAP_REPLICA_ID`` in Zenoh
+client mode, all on 127.0.0.1, and a plant in the test process (a Zenoh client of the router)
+streaming 96 seeded EKF sessions.
+
+- the start refuses what a replica cannot run with (not client mode, no router, no shared
+  store, an unreachable router or Redis, a duplicate id), each with what to do;
+- each sample is applied only at its session's owner (the rendezvous winner of the live
+  replicas), the others keep it in their ring (counted); estimates carry replica and epoch;
+- SIGTERM one of three while streaming: every sample answered exactly once, in order, with
+  the estimates of an EKF run directly on the whole stream;
+- SIGKILL one: every session answered again soon, each moved one reported ``restored`` on
+  ``evap/<id>/error``, one owner token per session once the view settles; restart it: the
+  sessions move back to their owners and continue, none lost.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import zenoh
+from conftest import (
+    ROOT,
+    experiments,
+    free_port,
+    metric,
+    reference_estimates,
+    start_server,
+    wait_for,
+)
+from test_state_redis import REDIS, RedisServer
+
+from service.cluster.membership import client_config
+from service.cluster.ownership import owner
+from service.state.redis import RedisStore
+
+pytestmark = pytest.mark.skipif(not Path(REDIS).exists(),
+                                reason="needs Debian's redis-server (.ci/run installs it)")
+
+N_SESSIONS = 96
+RATE_HZ = 20.0  # rounds per second: one sample of every session per round
+
+
+@dataclass
+class Cluster:
+    tmp: Path
+    endpoint: str
+    redis: RedisServer
+    router: subprocess.Popen
+    db: list[int] = field(default_factory=lambda: [0])
+
+    def state_url(self, db: int) -> str:
+        return f"redis://127.0.0.1:{self.redis.port}/{db}"
+
+    def replica_env(self, rid: str, db: int, **more: str) -> dict[str, str]:
+        return {"EVAP_REPLICA_ID": rid, "EVAP_ZENOH_MODE": "client",
+                "EVAP_ZENOH_CONNECT": self.endpoint, "EVAP_STATE": self.state_url(db),
+                "EVAP_SNAPSHOT_S": "0.5", "EVAP_ZENOH_LISTEN": "", **more}
+
+    def replica(self, rid: str, db: int, **more: str):
+        return start_server(self.tmp, **self.replica_env(rid, db, **more))
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("replicas")
+    redis = RedisServer(free_port(), tmp).start()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp / "router.log"
+    router = subprocess.Popen([sys.executable, "-m", "service.router", "--listen", endpoint],
+                              cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: "listening on" in log.read_text(), 30, "the router")
+        yield Cluster(tmp, endpoint, redis, router)
+    finally:
+        router.terminate()
+        router.wait(10)
+        redis.stop()
+
+
+def cluster_status(srv) -> dict | None:
+    try:
+        return httpx.get(srv.url + "/readyz", timeout=5).json().get("cluster")
+    except httpx.HTTPError:
+        return None
+
+
+def settled(servers, ids: set[str]) -> bool:
+    """Every replica sees exactly ``ids`` and has finished its take-overs."""
+    for srv in servers:
+        c = cluster_status(srv)
+        if c is None or set(c["members"]) != ids or not c["ready"] or c["taking"]:
+            return False
+    return True
+
+
+class Plant:
+    """The test's Zenoh client: publishers for the sessions, everything on x_hat and error
+    recorded with its arrival time."""
+
+    def __init__(self, endpoint: str, sids: list[str]):
+        self.session = zenoh.open(client_config([endpoint]))
+        self.lock = threading.Lock()
+        self.x_hat: dict[str, list[tuple[float, dict]]] = {s: [] for s in sids}
+        self.errors: dict[str, list[dict]] = {s: [] for s in sids}
+        self.subs = [self.session.declare_subscriber("evap/*/x_hat", self._on_x_hat),
+                     self.session.declare_subscriber("evap/*/error", self._on_error)]
+        self.pubs = {s: self.session.declare_publisher(f"evap/{s}/samples") for s in sids}
+
+    def _on_x_hat(self, sample) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.x_hat.setdefault(msg["session_id"], []).append((time.monotonic(), msg))
+
+    def _on_error(self, sample) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.errors.setdefault(msg["session_id"], []).append(msg)
+
+    def ks(self, sid: str) -> list[int]:
+        with self.lock:
+            return [m["k"] for _, m in self.x_hat[sid]]
+
+    def owners(self) -> dict[str, set[str]]:
+        """The owner tokens live now, as a liveliness get sees them."""
+        out: dict[str, set[str]] = {}
+        for reply in self.session.liveliness().get("evap/*/@owner/*", timeout=2.0):
+            if reply.ok is not None:
+                _, sid, _, rid = str(reply.ok.key_expr).split("/")
+                out.setdefault(sid, set()).add(rid)
+        return out
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = None,
+           until=None, rounds: list[int] | None = None):
+    """One sample of every session per round, RATE_HZ rounds a second; ``at[k]()`` runs
+    before round ``k``; stops early once ``until()``; appends each round's k to ``rounds``."""
+    t0 = time.monotonic()
+    for n, k in enumerate(ks):
+        if until is not None and until():
+            return
+        if at and k in at:
+            at[k]()
+        for i, sid in enumerate(sids):
+            plant.pubs[sid].put(json.dumps({"u": data["u"][i, k].tolist(),
+                                            "y": data["y"][i, k].tolist()}))
+        if rounds is not None:
+            rounds.append(k)
+        time.sleep(max(0.0, t0 + (n + 1) / RATE_HZ - time.monotonic()))
+
+
+@pytest.fixture
+def sessions():
+    return [f"plant-{i:03d}" for i in range(N_SESSIONS)]
+
+
+def start_three(cluster, db: int):
+    servers = {rid: cluster.replica(rid, db) for rid in ("r1", "r2", "r3")}
+    wait_for(lambda: settled(servers.values(), set(servers)), 60, "three replicas to agree")
+    return servers
+
+
+def stop_all(servers) -> None:
+    for srv in servers.values():
+        srv.stop()
+
+
+# --- the start ---------------------------------------------------------------------------
+
+def run_to_exit(tmp: Path, env: dict[str, str], timeout: float = 60.0) -> tuple[int, str]:
+    log = tmp / f"refused-{free_port()}.log"
+    full = {"EVAP_MODEL": "/nonexistent/meta_filter.pt", "EVAP_DEFAULT_BACKEND": "ekf", **env}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port",
+         str(free_port()), "--log-level", "warning"], cwd=ROOT,
+        env={**__import__("os").environ, **full}, stdout=log.open("wb"),
+        stderr=subprocess.STDOUT)
+    try:
+        rc = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"the replica started:\n{log.read_text()}") from None
+    return rc, log.read_text()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"EVAP_ZENOH_MODE": "peer"}, "EVAP_ZENOH_MODE=client"),
+    ({"EVAP_ZENOH_CONNECT": ""}, "EVAP_ZENOH_CONNECT=<the router's endpoint>"),
+    ({"EVAP_STATE": "sqlite:///x.sqlite"}, "EVAP_STATE=redis://HOST:PORT/DB"),
+    ({"EVAP_ZENOH_CONNECT": "unreachable"}, "cannot reach the Zenoh router"),
+    ({"EVAP_STATE": "unreachable"}, "cannot reach the state store"),
+    ({"EVAP_REPLICA_ID": "r 1"}, "EVAP_REPLICA_ID"),
+])
+def test_a_replica_that_cannot_run_is_refused_with_what_to_do(cluster, change, message):
+    env = cluster.replica_env("refused", 9)
+    for key, value in change.items():
+        if value == "unreachable":
+            value = f"tcp/127.0.0.1:{free_port()}" if "ZENOH" in key \
+                else f"redis://127.0.0.1:{free_port()}/0"
+        env[key] = value
+    rc, log = run_to_exit(cluster.tmp, env)
+    assert rc != 0 and message in log, log
+
+
+def test_a_duplicate_replica_id_is_refused(cluster):
+    first = cluster.replica("dup", 8)
+    try:
+        wait_for(lambda: (c := cluster_status(first)) and c["ready"], 30, "the first replica")
+        rc, log = run_to_exit(cluster.tmp, cluster.replica_env("dup", 8))
+        assert rc != 0 and "replica id 'dup' is already live" in log, log
+        assert cluster_status(first)["members"] == ["dup"]  # the first one is untouched
+    finally:
+        first.stop()
+
+
+# --- samples at their owner -----------------------------------------------------------------
+
+def test_each_sample_is_applied_at_its_owner_only(cluster, sessions):
+    servers = start_three(cluster, 1)
+    data = experiments(N_SESSIONS, 20, seed=211)
+    plant = Plant(cluster.endpoint, sessions)
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        stream(plant, sessions, data, range(20))
+        wait_for(lambda: all(len(plant.ks(s)) == 20 for s in sessions), 60, "every estimate")
+        for sid in sessions:
+            with plant.lock:
+                msgs = [m for _, m in plant.x_hat[sid]]
+            assert [m["k"] for m in msgs] == list(range(20))
+            assert {m["replica"] for m in msgs} == {owner(sid, set(servers))}
+            assert all(m["epoch"] >= 1 for m in msgs)
+        for rid, srv in servers.items():
+            mine = [s for s in sessions if owner(s, set(servers)) == rid]
+            body = httpx.get(srv.url + "/readyz").json()
+            assert body["sessions"] == len(mine) and body["cluster"]["owned"] == len(mine)
+            text = httpx.get(srv.url + "/metrics").text
+            foreign = float(next(x for x in text.splitlines()
+                                 if x.startswith("evap_zenoh_foreign_total ")).split()[1])
+            assert foreign == 20 * (N_SESSIONS - len(mine))
+        assert {s: o for s, o in plant.owners().items() if s in sessions} == \
+            {s: {owner(s, set(servers))} for s in sessions}
+    finally:
+        plant.close()
+        stop_all(servers)
+
+
+# --- failover ---------------------------------------------------------------------------------
+
+def test_sigterm_hands_over_every_sample_exactly_once_in_order(cluster, sessions):
+    T, at = 160, 50
+    servers = start_three(cluster, 2)
+    data = experiments(N_SESSIONS, T, seed=212)
+    plant = Plant(cluster.endpoint, sessions)
+    victim = servers["r2"]
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        stream(plant, sessions, data, range(T),
+               at={at: lambda: victim.proc.send_signal(signal.SIGTERM)})
+        # uvicorn re-raises the signal once its shutdown is done
+        assert victim.proc.wait(30) in (0, -signal.SIGTERM)
+        assert "drain incomplete" not in victim.log() and "failed" not in victim.log()
+        wait_for(lambda: all(len(plant.ks(s)) >= T for s in sessions), 60, "every estimate")
+        time.sleep(1.0)  # a duplicate would come within this
+        moved = [s for s in sessions if owner(s, {"r1", "r2", "r3"}) == "r2"]
+        assert moved
+        for sid in sessions:
+            assert plant.ks(sid) == list(range(T)), sid
+            assert not plant.errors[sid], plant.errors[sid]
+        for sid in moved[:8]:
+            i = sessions.index(sid)
+            ref_x, ref_std = reference_estimates("ekf", None, data["u"][i], data["y"][i])
+            with plant.lock:
+                msgs = [m for _, m in plant.x_hat[sid]]
+            np.testing.assert_allclose([m["x_hat"] for m in msgs], ref_x, rtol=1e-9, atol=1e-7)
+            assert [m["replica"] for m in msgs][0] == "r2"
+            assert msgs[-1]["replica"] == owner(sid, {"r1", "r3"})
+    finally:
+        plant.close()
+        stop_all(servers)
+
+
+def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
+    T1, kill_at, T_MAX = 120, 40, 1000
+    ids = {"r1", "r2", "r3"}
+    servers = start_three(cluster, 3)
+    data = experiments(N_SESSIONS, T_MAX, seed=213)
+    plant = Plant(cluster.endpoint, sessions)
+    moved = [s for s in sessions if owner(s, ids) == "r2"]
+    killed_at: list[float] = []
+
+    def kill() -> None:
+        killed_at.append(time.monotonic())
+        servers["r2"].proc.send_signal(signal.SIGKILL)
+
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        stream(plant, sessions, data, range(T1), at={kill_at: kill})
+        servers["r2"].proc.wait(10)
+        survivors = [servers["r1"], servers["r3"]]
+        wait_for(lambda: settled(survivors, {"r1", "r3"}), 30, "the survivors' view")
+        wait_for(lambda: all(plant.ks(s) and plant.ks(s)[-1] == T1 - 1 for s in sessions), 60,
+                 "every session answered again")
+        # Every moved session answered again within the lease (Zenoh's default, 10 s) + 2 s
+        # after the kill, from its runner-up, and reported its restore on evap/<id>/error.
+        delays = []
+        for sid in moved:
+            with plant.lock:
+                first = next(t for t, m in plant.x_hat[sid] if m["replica"] != "r2")
+                restored = [e for e in plant.errors[sid] if e["error"] == "restored"]
+            delays.append(first - killed_at[0])
+            assert len(restored) == 1 and "restored it as of k=" in restored[0]["detail"]
+            assert {m["replica"] for _, m in plant.x_hat[sid] if _ > killed_at[0] + 0.5} == \
+                {owner(sid, {"r1", "r3"})}
+        print(f"SIGKILL: {len(moved)} sessions answered again after "
+              f"{min(delays):.2f}..{max(delays):.2f} s")
+        assert max(delays) < 10.0 + 2.0
+        # Nothing lost: the kept samples covered what the snapshot lacked (each k at least
+        # once; the ones between the last snapshot and the kill may come twice), and the
+        # state continued from the right place: the last estimates are the reference's.
+        for sid in sessions:
+            ks = plant.ks(sid)
+            assert set(ks) == set(range(T1)) and len(ks) - T1 <= kill_at, sid
+        for sid in moved[:6]:
+            i = sessions.index(sid)
+            ref_x, _ = reference_estimates("ekf", None, data["u"][i, :T1], data["y"][i, :T1])
+            with plant.lock:
+                last = plant.x_hat[sid][-1][1]
+            np.testing.assert_allclose(last["x_hat"], ref_x[-1], rtol=1e-9, atol=1e-7)
+        wait_for(lambda: {s: o for s, o in plant.owners().items() if s in sessions} ==
+                 {s: {owner(s, {"r1", "r3"})} for s in sessions}, 10, "one owner each")
+        assert not any(plant.errors[s] for s in sessions if s not in moved)
+
+        # Restart r2 while the plant streams: its sessions move back by the clean handoff,
+        # every sample of this phase answered exactly once, in order.
+        n_before = {s: len(plant.ks(s)) for s in sessions}
+        # The restart takes a few seconds (more on a busy machine): the plant streams until
+        # the view with r2 has settled and 40 rounds beyond.
+        done = threading.Event()
+        rounds: list[int] = []
+        streamer = threading.Thread(target=stream, args=(plant, sessions, data,
+                                                         range(T1, T_MAX)),
+                                    kwargs={"until": done.is_set, "rounds": rounds})
+        streamer.start()
+        try:
+            servers["r2"] = cluster.replica("r2", 3)
+            wait_for(lambda: settled(servers.values(), ids), 60, "the view with r2 again")
+            n_settled = len(rounds)
+            wait_for(lambda: len(rounds) >= n_settled + 40, 30, "40 rounds more")
+        finally:
+            done.set()
+            streamer.join()
+        T2 = T1 + len(rounds)
+        assert T2 < T_MAX, "the restart took longer than the data"
+        wait_for(lambda: all(plant.ks(s)[-1] == T2 - 1 for s in sessions), 60, "phase two")
+        time.sleep(1.0)  # a duplicate would come within this
+        for sid in sessions:
+            assert plant.ks(sid)[n_before[sid]:] == list(range(T1, T2)), sid
+        for sid in moved[:6]:
+            i = sessions.index(sid)
+            ref_x, _ = reference_estimates("ekf", None, data["u"][i, :T2], data["y"][i, :T2])
+            with plant.lock:
+                msgs = [m for _, m in plant.x_hat[sid]][n_before[sid]:]
+            np.testing.assert_allclose([m["x_hat"] for m in msgs], ref_x[T1:T2], rtol=1e-9,
+                                       atol=1e-7)
+            assert [m["replica"] for m in msgs][0] == owner(sid, {"r1", "r3"})
+            assert msgs[-1]["replica"] == "r2"
+        wait_for(lambda: {s: o for s, o in plant.owners().items() if s in sessions} ==
+                 {s: {owner(s, ids)} for s in sessions}, 10, "one owner each, r2 back")
+    finally:
+        plant.close()
+        stop_all(servers)
+
+
+def test_a_fenced_write_closes_the_session_and_two_owners_are_counted(cluster):
+    """Another replica's claim (the store's own ``claim``, as a successor after a split
+    would call it) makes this replica's next snapshot of the session refused: counted, the
+    session closed here. An owner token of another replica for one of its sessions is a
+    two-owner sighting: logged and counted."""
+    srv = cluster.replica("solo", 4)
+    plant = Plant(cluster.endpoint, ["fenced-1", "fenced-2"])
+    other = RedisStore(cluster.state_url(4))
+    try:
+        wait_for(lambda: (c := cluster_status(srv)) and c["ready"], 30, "the replica")
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replica's subscriber")
+        data = experiments(2, 10, seed=214)
+        stream(plant, ["fenced-1", "fenced-2"], data, range(5))
+        wait_for(lambda: len(plant.ks("fenced-1")) == 5 and len(plant.ks("fenced-2")) == 5,
+                 30, "the estimates")
+        wait_for(lambda: other.stored_ids() >= {"fenced-1", "fenced-2"}, 30, "the snapshots")
+        assert plant.owners().get("fenced-1") == {"solo"}
+        other.claim(["fenced-1"])
+        stream(plant, ["fenced-1", "fenced-2"], data, range(5, 6))  # both due again
+        m = lambda: metric(httpx.get(srv.url + "/metrics").text,  # noqa: E731
+                           "evap_cluster_fenced_total")
+        wait_for(lambda: m() == 1, 30, "the fenced write to be counted")
+        assert "taken over by another replica" in srv.log()
+        assert other.stored_ids() >= {"fenced-2"}
+        token = plant.session.liveliness().declare_token("evap/fenced-2/@owner/intruder")
+        wait_for(lambda: metric(httpx.get(srv.url + "/metrics").text,
+                                "evap_cluster_two_owners_total") == 1, 30, "two owners seen")
+        assert "session fenced-2 has two owners: intruder, solo" in srv.log()
+        token.undeclare()
+    finally:
+        other.close()
+        plant.close()
+        srv.stop()
