@@ -30,6 +30,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 
 from service.access import Access, KeysFileError
 from service.backends import Backends, ModelRejectedError
+from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
 from service.cluster.replica import start_replica
 from service.events import EventHub
@@ -144,7 +145,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         replica = None
         if s.replica_id is not None:  # SPEC 9: the join stops the start if it is refused
             try:
-                replica = await start_replica(s, store, bridge, snapshotter, metrics)
+                replica = await start_replica(s, store, bridge, snapshotter, metrics, app)
             except ClusterError as exc:
                 log.error("cannot start replica %s: %s", s.replica_id, exc)
                 await snapshotter.close(clean=False)
@@ -189,6 +190,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
     install_handlers(app)
     app.add_middleware(SamplesFastPath)  # POST /sessions/{id}/samples, the hot path
+    # In front of it and of the routers: a replica forwards another replica's sessions
+    # (inert without EVAP_REPLICA_ID).
+    app.add_middleware(Forwarding)
     app.include_router(sessions.router)
     app.include_router(health.router)
     app.include_router(events.router)

@@ -48,6 +48,9 @@ class Metrics:
         self.cluster_handoffs = Counter(
             "evap_cluster_handoffs", "replicas: sessions handed over or taken over",
             ["direction"], registry=r)
+        self.cluster_forwarded = Counter(
+            "evap_cluster_forwarded", "replicas: HTTP requests forwarded to their session's "
+            "owner", registry=r)
         self.cluster_replayed = Counter(
             "evap_cluster_replayed", "replicas: kept foreign samples applied after a take-over",
             registry=r)

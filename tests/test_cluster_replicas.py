@@ -7,8 +7,10 @@ streaming 96 seeded EKF sessions.
   store, an unreachable router or Redis, a duplicate id), each with what to do;
 - each sample is applied only at its session's owner (the rendezvous winner of the live
   replicas), the others keep it in their ring (counted); estimates carry replica and epoch;
-- SIGTERM one of three while streaming: every sample answered exactly once, in order, with
-  the estimates of an EKF run directly on the whole stream;
+- HTTP on any replica: requests forwarded to the owner are answered as if local;
+- SIGTERM one of three while streaming (96 sessions over Zenoh, 24 over HTTP to random
+  replicas): every sample answered exactly once, in order, with the estimates of an EKF run
+  directly on the whole stream;
 - SIGKILL one: every session answered again soon, each moved one reported ``restored`` on
   ``evap/<id>/error``, one owner token per session once the view settles; restart it: the
   sessions move back to their owners and continue, none lost.
@@ -261,17 +263,85 @@ def test_each_sample_is_applied_at_its_owner_only(cluster, sessions):
 
 # --- failover ---------------------------------------------------------------------------------
 
-def test_sigterm_hands_over_every_sample_exactly_once_in_order(cluster, sessions):
+class HttpStreamer(threading.Thread):
+    """A client streaming one sample a request to each of its sessions, round after round,
+    each request to a seeded random replica (:func:`call`), until stopped; it records the
+    ``k`` each answer gives."""
+
+    def __init__(self, servers: list, sids: list[str], seed: int, n_max: int = 2000):
+        super().__init__()
+        self.servers, self.sids = servers, sids
+        self.data = experiments(len(sids), n_max, seed=seed)
+        self.rng = np.random.default_rng(seed)
+        self.ks: dict[str, list[int]] = {s: [] for s in sids}
+        self.stop = threading.Event()
+        self.failure: str | None = None
+
+    def run(self) -> None:
+        try:
+            for k in range(len(self.data["u"][0])):
+                if self.stop.is_set():
+                    return
+                for i, sid in enumerate(self.sids):
+                    r = call(self.servers, self.rng, "POST", f"/sessions/{sid}/samples",
+                             json={"u": self.data["u"][i, k].tolist(),
+                                   "y": self.data["y"][i, k].tolist()})
+                    if r.status_code != 200:
+                        raise AssertionError(f"{sid} k={k}: {r.status_code} {r.text}")
+                    self.ks[sid].append(r.json()["k"])  # one sample: one estimate
+        except BaseException as exc:
+            self.failure = repr(exc)
+
+
+def test_sigterm_hands_over_every_sample_exactly_once_in_order(cluster, sessions,
+                                                                http_sessions):
     T, at = 160, 50
     servers = start_three(cluster, 2)
     data = experiments(N_SESSIONS, T, seed=212)
     plant = Plant(cluster.endpoint, sessions)
     victim = servers["r2"]
+    rng = np.random.default_rng(216)
+    for sid in http_sessions:
+        r = call(list(servers.values()), rng, "POST", "/sessions",
+                 json={"session_id": sid, "backend": "ekf"})
+        assert r.status_code == 201, r.text
+    web = HttpStreamer(list(servers.values()), http_sessions, seed=217)
     try:
         wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
                  "the replicas' subscribers")
-        stream(plant, sessions, data, range(T),
-               at={at: lambda: victim.proc.send_signal(signal.SIGTERM)})
+        web.start()
+        at_sigterm: dict[str, int] = {}
+
+        def sigterm() -> None:
+            at_sigterm.update({s: len(v) for s, v in web.ks.items()})
+            victim.proc.send_signal(signal.SIGTERM)
+
+        try:
+            stream(plant, sessions, data, range(T), at={at: sigterm})
+            # HTTP samples before the SIGTERM and after the handoff, for every session
+            wait_for(lambda: web.failure or all(len(web.ks[s]) > at_sigterm[s] + 1
+                                                for s in http_sessions), 60,
+                     "HTTP samples after the handoff")
+        finally:
+            web.stop.set()
+            web.join()
+        assert web.failure is None, web.failure
+        # over HTTP too: every sample answered once, in order, through the handoff
+        assert all(web.ks[s] == list(range(len(web.ks[s]))) for s in http_sessions), web.ks
+        print(f"HTTP: {min(map(len, web.ks.values()))}..{max(map(len, web.ks.values()))} "
+              "samples a session")
+        assert sum(at_sigterm.values()) > 0  # the HTTP stream was under way at the SIGTERM
+        web_moved = [s for s in http_sessions if owner(s, {"r1", "r2", "r3"}) == "r2"]
+        assert web_moved
+        for sid in web_moved[:4]:
+            info = httpx.get(f"{servers['r1'].url}/sessions/{sid}").json()
+            i = http_sessions.index(sid)
+            n = len(web.ks[sid])
+            assert info["k"] == n - 1
+            ref_x, _ = reference_estimates("ekf", None, web.data["u"][i, :n],
+                                           web.data["y"][i, :n])
+            np.testing.assert_allclose(info["estimate"]["x_hat"], ref_x[-1], rtol=1e-9,
+                                       atol=1e-7)
         # uvicorn re-raises the signal once its shutdown is done
         assert victim.proc.wait(30) in (0, -signal.SIGTERM)
         assert "drain incomplete" not in victim.log() and "failed" not in victim.log()
@@ -422,3 +492,75 @@ def test_a_fenced_write_closes_the_session_and_two_owners_are_counted(cluster):
         other.close()
         plant.close()
         srv.stop()
+
+
+# --- HTTP on any replica -----------------------------------------------------------------
+
+_clients: dict[tuple[int, str], httpx.Client] = {}  # (thread, url): kept-alive connections
+_clients_lock = threading.Lock()
+
+
+def call(servers: list, rng: np.random.Generator, method: str, path: str, timeout: float = 20.0,
+         **kw) -> httpx.Response:
+    """A client that knows nothing of owners: a seeded random replica each time; a 503 with
+    Retry-After (a session moving) or a replica that is gone is tried again elsewhere."""
+    deadline = time.monotonic() + timeout
+    while True:
+        srv = servers[int(rng.integers(len(servers)))]
+        try:
+            with _clients_lock:
+                client = _clients.setdefault(
+                    (threading.get_ident(), srv.url), httpx.Client(base_url=srv.url,
+                                                                   timeout=30.0))
+            r = client.request(method, path, **kw)
+        except httpx.TransportError:
+            r = None
+        if r is not None and not (r.status_code == 503 and "retry-after" in r.headers):
+            return r
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{method} {path}: no answer in {timeout} s "
+                                 f"({None if r is None else r.text})")
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def http_sessions():
+    return [f"web-{i:02d}" for i in range(24)]
+
+
+def test_http_on_any_replica_is_answered_as_if_local(cluster, http_sessions):
+    """Requests go to a random replica: forwarded to the owner, the answers are the owner's
+    (sample posts in order, estimates of the EKF run directly), and any replica's GET says
+    the same."""
+    servers = start_three(cluster, 5)
+    rng = np.random.default_rng(215)
+    data = experiments(len(http_sessions), 30, seed=215)
+    replicas = list(servers.values())
+    try:
+        for sid in http_sessions:
+            r = call(replicas, rng, "POST", "/sessions", json={"session_id": sid,
+                                                               "backend": "ekf"})
+            assert r.status_code == 201, r.text
+        for k in range(0, 30, 3):  # three samples a request
+            for i, sid in enumerate(http_sessions):
+                r = call(replicas, rng, "POST", f"/sessions/{sid}/samples", json={"samples": [
+                    {"u": data["u"][i, j].tolist(), "y": data["y"][i, j].tolist()}
+                    for j in range(k, k + 3)]})
+                assert r.status_code == 200, r.text
+                assert [e["k"] for e in r.json()["estimates"]] == [k, k + 1, k + 2], sid
+        for i, sid in enumerate(http_sessions):
+            infos = [httpx.get(f"{srv.url}/sessions/{sid}").json() for srv in replicas]
+            assert all(x["k"] == 29 for x in infos), infos
+            assert len({json.dumps(x["estimate"]) for x in infos}) == 1
+            ref_x, _ = reference_estimates("ekf", None, data["u"][i], data["y"][i])
+            np.testing.assert_allclose(infos[0]["estimate"]["x_hat"], ref_x[-1], rtol=1e-9,
+                                       atol=1e-7)
+        forwarded = sum(metric(httpx.get(s.url + "/metrics").text,
+                               "evap_cluster_forwarded_total") for s in replicas)
+        assert forwarded > 0
+        for rid, srv in servers.items():
+            mine = {s for s in http_sessions if owner(s, set(servers)) == rid}
+            listed = httpx.get(srv.url + "/readyz").json()["sessions"]
+            assert listed == len(mine)
+    finally:
+        stop_all(servers)

@@ -105,6 +105,7 @@ class Replica:
         self.ready = False  # the first reconcile after joining is done
         self.two_owners: set[str] = set()
         self._unfit: set[str] = set()  # records this replica cannot restore (left alone)
+        self.answering = None  # the queryable of forwarded HTTP requests, once started
 
     # --- life cycle ---------------------------------------------------------------------
     async def start(self) -> View:
@@ -142,6 +143,8 @@ class Replica:
         """After the final snapshot: forget the generations, withdraw the owner tokens and
         then this replica's token (the others take its sessions over)."""
         await self.stop_moving()
+        if self.answering is not None:
+            self.answering.close()
         self.state.release(list(self._tokens))
         for sid in list(self._tokens):
             self._undeclare(sid)
@@ -149,6 +152,21 @@ class Replica:
         if self._owner_sub is not None:
             await asyncio.to_thread(self._owner_sub.undeclare)
             self._owner_sub = None
+
+    async def hold_if_known(self, sid: str) -> bool:
+        """A session of ours not open here: if another replica holds its owner token or the
+        store has its record, hold it for a take-over (True)."""
+        if sid in self._unfit:
+            return False
+        if self._owners.get(sid, set()) - {self.replica_id} or \
+                await asyncio.to_thread(self.state.has, sid):
+            self._admit(sid)
+            return True
+        return False
+
+    def taking(self, sid: str) -> bool:
+        """Whether ``sid`` is held here for a take-over (its requests: retry in a moment)."""
+        return sid in self._holding
 
     def status(self) -> dict:
         v = self.membership.view
@@ -348,7 +366,7 @@ class Replica:
 
 
 async def start_replica(settings: Settings, sessions: SessionStore, bridge: ZenohBridge,
-                        snapshotter: Snapshotter, metrics: Metrics) -> Replica:
+                        snapshotter: Snapshotter, metrics: Metrics, app=None) -> Replica:
     """The app's start of a replica (``EVAP_REPLICA_ID``): the Zenoh client session (refused
     without a router), the bridge on it (foreign samples ringed from the first one), then the
     join. :class:`ClusterError` saying what to do; nothing stays open after one."""
@@ -373,4 +391,9 @@ async def start_replica(settings: Settings, sessions: SessionStore, bridge: Zeno
     except BaseException:
         await bridge.close()
         raise
+    if app is not None:  # HTTP forwarded by the other replicas (service.cluster.forwarding)
+        from service.cluster.forwarding import Answering
+
+        replica.answering = Answering(app, replica)
+        replica.answering.start()
     return replica

@@ -261,6 +261,10 @@ class RedisStore:
         """The ids of the sessions the store holds a record of."""
         return {s.decode() for s in self._client.smembers(INDEX)}
 
+    def has(self, session_id: str) -> bool:
+        """Whether the store holds a record of this session."""
+        return bool(self._client.sismember(INDEX, session_id))
+
     def generation(self, session_id: str) -> int:
         """The generation this store holds for a session (0: never claimed)."""
         with self._lock:

@@ -1,0 +1,295 @@
+"""HTTP on any replica (SPEC 9): a request for a session another replica owns is forwarded to
+its owner over Zenoh and answered as if local.
+
+:class:`Forwarding` is an ASGI middleware in front of the whole app (so in front of both the
+REST routers and the samples fast path: one function decides, :meth:`Forwarding.route`).
+For ``/sessions/<id>`` and ``/sessions/<id>/...`` (not ``/events``, a stream) it
+authenticates the request as the app would (:func:`service.access.authorize`, so the tenant
+prefix of ``<id>`` is known), and then:
+
+- the session is this replica's: the app answers;
+- it is being taken over here (its samples held for the handoff): ``503`` with
+  ``Retry-After: 1``, so that no sample is applied twice or before the state it follows;
+- another replica owns it: the request (method, path, query, headers, body and the client's
+  address) goes as a Zenoh query to ``evap/@replicas/<owner>/http``; the owner runs it
+  through its own app, with ``x-evap-forwarded: <this replica>`` (never forwarded again: a
+  forwarded request for a session the owner does not hold either is a ``503`` with
+  ``Retry-After``, the view is settling) and its answer comes back unchanged.
+
+The owner checks the key again (the ``Authorization`` header travels with the request). The
+queryable answers any Zenoh participant the router lets query ``evap/@replicas/*/http``:
+give the router an access-control rule that only replicas may (docs/cluster.md).
+
+May import Zenoh, the core's access and error modules, and the standard library.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import json
+import logging
+import uuid
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from service.access import Role, authorize
+from service.access.tenancy import namespaced
+from service.errors import EvapError
+
+if TYPE_CHECKING:
+    from starlette.types import ASGIApp, Receive, Scope, Send
+
+    from service.cluster.replica import Replica
+
+log = logging.getLogger("evap.cluster")
+
+FORWARDED = b"x-evap-forwarded"
+PREFIX = "/sessions/"
+TIMEOUT_S = 30.0  # a forwarded request's answer waits at most this long
+_KEPT_HEADERS = {b"authorization", b"content-type", b"accept", b"cookie", b"x-forwarded-for"}
+
+
+def http_key(replica_id: str) -> str:
+    return f"evap/@replicas/{replica_id}/http"
+
+
+def path_session(scope: Scope) -> str | None:
+    """The ``<id>`` of ``/sessions/<id>`` or ``/sessions/<id>/...`` (not ``.../events``)."""
+    if scope["type"] != "http":
+        return None
+    path: str = scope["path"]
+    root = scope.get("root_path", "")
+    if root and path.startswith(root):
+        path = path[len(root):]
+    if not path.startswith(PREFIX):
+        return None
+    sid, _, rest = path[len(PREFIX):].partition("/")
+    if not sid or rest == "events":
+        return None
+    return sid
+
+
+async def _read_body(receive: Receive) -> bytes | None:
+    chunks = []
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return None
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            return b"".join(chunks)
+
+
+async def _send(send: Send, status: int, headers: list[tuple[bytes, bytes]],
+                body: bytes) -> None:
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+async def _retry_later(send: Send, detail: str) -> None:
+    body = json.dumps({"error": "unavailable", "detail": detail}).encode()
+    await _send(send, 503, [(b"content-type", b"application/json"), (b"retry-after", b"1"),
+                            (b"content-length", str(len(body)).encode())], body)
+
+
+def _replay(body: bytes) -> Receive:
+    """A ``receive`` that gives ``body`` (already read) once."""
+    done = False
+
+    async def receive():
+        nonlocal done
+        if done:
+            await asyncio.Event().wait()
+        done = True
+        return {"type": "http.request", "body": body, "more_body": False}
+    return receive
+
+
+def _local_id(replica: Replica, scope: Scope) -> str:
+    """A new session id (uuid4 hex, as the store would pick) that this replica owns, so
+    that the session is created where it will live (about n tries for n replicas)."""
+    try:
+        who = authorize(scope, scope["app"].state.access, Role.writer)
+        tenant = who.scope
+    except EvapError:
+        tenant = None  # the app refuses the request anyway
+    for _ in range(1000):
+        sid = uuid.uuid4().hex
+        if replica.membership.is_local(namespaced(tenant, sid) if tenant else sid):
+            return sid
+    return uuid.uuid4().hex
+
+
+class Forwarding:
+    """ASGI middleware (see the module docstring); inert until the app has a replica."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        replica = getattr(scope["app"].state, "replica", None) if scope["type"] == "http" \
+            else None
+        sid = path_session(scope) if replica is not None else None
+        if sid is not None:
+            await self.route(replica, sid, scope, receive, send)
+        elif replica is not None and scope["method"] == "POST" and \
+                scope["path"].rstrip("/") == "/sessions":
+            await self.create(replica, scope, receive, send)
+        else:
+            await self.app(scope, receive, send)
+
+    async def create(self, replica: Replica, scope: Scope, receive: Receive,
+                     send: Send) -> None:
+        """``POST /sessions``: with a ``session_id``, where that session will live (forwarded
+        like any request of it); without one, here, under an id this replica owns."""
+        body = await _read_body(receive)
+        if body is None:
+            return
+        try:
+            obj = json.loads(body) if body.strip() else {}
+        except ValueError:
+            obj = None  # the app answers the malformed body
+        if isinstance(obj, dict) and obj.get("session_id") is None:
+            obj["session_id"] = _local_id(replica, scope)
+            body = json.dumps(obj).encode()
+            scope = {**scope, "headers": [(k, v) for k, v in scope["headers"]
+                                          if k != b"content-length"]
+                     + [(b"content-length", str(len(body)).encode())]}
+        if isinstance(obj, dict) and isinstance(obj.get("session_id"), str):
+            await self.route(replica, obj["session_id"], scope, _replay(body), send,
+                             creating=True)
+        else:
+            await self.app(scope, _replay(body), send)
+
+    async def route(self, replica: Replica, sid: str, scope: Scope, receive: Receive,
+                    send: Send, creating: bool = False) -> None:
+        """The one decision: answer here, ask to retry, or forward to the owner."""
+        role = Role.reader if scope["method"] in ("GET", "HEAD") else Role.writer
+        try:
+            who = authorize(scope, scope["app"].state.access, role)
+        except EvapError:  # the app answers the error, as any replica would
+            await self.app(scope, receive, send)
+            return
+        full = namespaced(who.scope, sid) if who.scope else sid
+        if replica.taking(full):
+            await _retry_later(send, f"session {full!r} is being taken over by this replica: "
+                                     "retry in 1 s")
+            return
+        placement = replica.membership
+        if placement.is_local(full):
+            # Ours, not open here, but stored or held elsewhere: it is coming (a take-over).
+            if not creating and replica.sessions.find(full) is None \
+                    and await replica.hold_if_known(full):
+                await _retry_later(send, f"session {full!r} is being taken over by this "
+                                         "replica: retry in 1 s")
+                return
+            await self.app(scope, receive, send)
+            return
+        if any(k == FORWARDED for k, _ in scope["headers"]):
+            await _retry_later(send, f"session {full!r} is moving between replicas: retry in "
+                                     "1 s")
+            return
+        body = await _read_body(receive)
+        if body is None:
+            return
+        to = placement.owner(full)
+        request = {"method": scope["method"], "path": scope["path"],
+                   "query": scope.get("query_string", b"").decode("latin-1"),
+                   "headers": [[k.decode("latin-1"), v.decode("latin-1")]
+                               for k, v in scope["headers"] if k in _KEPT_HEADERS],
+                   "client": list(scope["client"]) if scope.get("client") else None,
+                   "body": base64.b64encode(body).decode(), "from": replica.replica_id}
+        answer = await asyncio.to_thread(self._ask, replica.z, to, json.dumps(request))
+        if answer is None:
+            await _retry_later(send, f"the owner of session {full!r}, replica {to}, did not "
+                                     "answer: retry in 1 s")
+            return
+        replica.metrics.cluster_forwarded.inc()
+        await _send(send, answer["status"],
+                    [(k.encode("latin-1"), v.encode("latin-1")) for k, v in answer["headers"]],
+                    base64.b64decode(answer["body"]))
+
+    @staticmethod
+    def _ask(z: zenoh.Session, to: str, payload: str) -> dict | None:
+        """Blocking: the owner's answer, or None (no answer in time, or a broken one)."""
+        for reply in z.get(http_key(to), payload=payload, timeout=TIMEOUT_S):
+            if reply.ok is not None:
+                with contextlib.suppress(ValueError, KeyError):
+                    return json.loads(reply.ok.payload.to_bytes())
+        return None
+
+
+class Answering:
+    """The owner's side: the queryable ``evap/@replicas/<id>/http`` that runs a forwarded
+    request through this replica's app."""
+
+    def __init__(self, app: ASGIApp, replica: Replica):
+        self.app = app
+        self.replica = replica
+        self._queryable = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._queryable = self.replica.z.declare_queryable(
+            http_key(self.replica.replica_id), self._on_query)
+
+    def close(self) -> None:
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Zenoh thread: hand the query to the loop; the reply is sent from there."""
+        with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+            asyncio.run_coroutine_threadsafe(self._answer(query), self._loop)
+
+    async def _answer(self, query: zenoh.Query) -> None:
+        try:
+            req = json.loads(query.payload.to_bytes())
+            status, headers, body = await self._run(req)
+            out = {"status": status, "headers": headers,
+                   "body": base64.b64encode(body).decode()}
+        except Exception as exc:  # a malformed query: answered, never a crash
+            log.warning("a forwarded request could not be answered: %r", exc)
+            out = {"status": 400, "headers": [["content-type", "application/json"]],
+                   "body": base64.b64encode(json.dumps(
+                       {"error": "invalid_input",
+                        "detail": "malformed forwarded request"}).encode()).decode()}
+        await asyncio.to_thread(query.reply, query.key_expr, json.dumps(out))
+
+    async def _run(self, req: dict) -> tuple[int, list[list[str]], bytes]:
+        headers = [(k.encode("latin-1").lower(), v.encode("latin-1"))
+                   for k, v in req["headers"]]
+        headers.append((FORWARDED, req["from"].encode("latin-1")))
+        client = tuple(req["client"]) if req.get("client") else None
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+                 "method": req["method"], "scheme": "http", "path": req["path"],
+                 "raw_path": req["path"].encode(), "root_path": "",
+                 "query_string": req["query"].encode("latin-1"), "headers": headers,
+                 "client": client, "server": ("127.0.0.1", 0)}
+        body = base64.b64decode(req["body"])
+        sent = False
+        status, out_headers, chunks = 500, [], []
+
+        async def receive():
+            nonlocal sent
+            if sent:
+                await asyncio.Event().wait()  # no disconnect: the answer is collected whole
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(message):
+            nonlocal status, out_headers
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                out_headers = [[k.decode("latin-1"), v.decode("latin-1")]
+                               for k, v in message.get("headers", [])]
+            elif message["type"] == "http.response.body":
+                chunks.append(message.get("body", b""))
+
+        await self.app(scope, receive, send)
+        return status, out_headers, b"".join(chunks)
