@@ -72,21 +72,31 @@ class Cluster:
     def replica(self, rid: str, db: int, **more: str):
         return start_server(self.tmp, **self.replica_env(rid, db, **more))
 
+    def restart_router(self) -> None:
+        self.router = start_router(self.tmp, self.endpoint)
+
+
+def start_router(tmp: Path, endpoint: str) -> subprocess.Popen:
+    log = tmp / f"router-{free_port()}.log"
+    router = subprocess.Popen([sys.executable, "-m", "service.router", "--listen", endpoint],
+                              cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    wait_for(lambda: "listening on" in log.read_text(), 30, "the router")
+    return router
+
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("replicas")
     redis = RedisServer(free_port(), tmp).start()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    log = tmp / "router.log"
-    router = subprocess.Popen([sys.executable, "-m", "service.router", "--listen", endpoint],
-                              cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    c = None
     try:
-        wait_for(lambda: "listening on" in log.read_text(), 30, "the router")
-        yield Cluster(tmp, endpoint, redis, router)
+        c = Cluster(tmp, endpoint, redis, start_router(tmp, endpoint))
+        yield c
     finally:
-        router.terminate()
-        router.wait(10)
+        if c is not None:
+            c.router.terminate()
+            c.router.wait(10)
         redis.stop()
 
 
@@ -143,7 +153,8 @@ class Plant:
         return out
 
     def close(self) -> None:
-        self.session.close()
+        if not self.session.is_closed():
+            self.session.close()
 
 
 def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = None,
@@ -563,4 +574,49 @@ def test_http_on_any_replica_is_answered_as_if_local(cluster, http_sessions):
             listed = httpx.get(srv.url + "/readyz").json()["sessions"]
             assert listed == len(mine)
     finally:
+        stop_all(servers)
+
+
+def test_a_replica_that_loses_the_router_owns_nothing_until_it_is_back(cluster):
+    """The router SIGKILLed: alone in its view, each replica would claim every session; it
+    marks itself isolated instead (owns nothing, /readyz 503), snapshots and releases what it
+    held. The router restarted on the same endpoint: the replicas own their sessions again,
+    restored at the k they had."""
+    sids = [f"iso-{i:02d}" for i in range(16)]
+    servers = {rid: cluster.replica(rid, 7) for rid in ("r1", "r2")}
+    wait_for(lambda: settled(servers.values(), set(servers)), 60, "two replicas to agree")
+    data = experiments(len(sids), 20, seed=218)
+    plant = Plant(cluster.endpoint, sids)
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        stream(plant, sids, data, range(10))
+        wait_for(lambda: all(len(plant.ks(s)) == 10 for s in sids), 30, "the estimates")
+        plant.close()
+        cluster.router.kill()
+        cluster.router.wait(10)
+        for srv in servers.values():
+            wait_for(lambda srv=srv: (c := cluster_status(srv)) and c["isolated"]
+                     and c["owned"] == 0 and httpx.get(srv.url + "/readyz").status_code == 503
+                     and httpx.get(srv.url + "/readyz").json()["sessions"] == 0, 30,
+                     "the replica to isolate itself")
+        assert RedisStore(cluster.state_url(7)).stored_ids() >= set(sids)
+        cluster.restart_router()
+        for srv in servers.values():
+            wait_for(lambda srv=srv: (c := cluster_status(srv)) and not c["isolated"], 60,
+                     "the replica to see the router again")
+        wait_for(lambda: settled(servers.values(), set(servers)), 60, "the view again")
+        plant = Plant(cluster.endpoint, sids)
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        stream(plant, sids, data, range(10, 20))
+        wait_for(lambda: all(plant.ks(s)[-1:] == [19] for s in sids), 30, "the estimates")
+        for sid in sids:
+            assert plant.ks(sid) == list(range(10, 20)), sid  # continued, not restarted
+        ref_x, _ = reference_estimates("ekf", None, data["u"][0], data["y"][0])
+        with plant.lock:
+            np.testing.assert_allclose(plant.x_hat[sids[0]][-1][1]["x_hat"], ref_x[-1],
+                                       rtol=1e-9, atol=1e-7)
+    finally:
+        plant.close()
         stop_all(servers)

@@ -118,7 +118,7 @@ def _local_id(replica: Replica, scope: Scope) -> str:
         tenant = None  # the app refuses the request anyway
     for _ in range(1000):
         sid = uuid.uuid4().hex
-        if replica.membership.is_local(namespaced(tenant, sid) if tenant else sid):
+        if replica.is_local(namespaced(tenant, sid) if tenant else sid):
             return sid
     return uuid.uuid4().hex
 
@@ -178,7 +178,11 @@ class Forwarding:
             await _retry_later(send, f"session {full!r} is being taken over by this replica: "
                                      "retry in 1 s")
             return
-        placement = replica.membership
+        if replica.isolated:
+            await _retry_later(send, "this replica has lost its Zenoh router: retry in 1 s "
+                                     "(at another replica)")
+            return
+        placement = replica
         if placement.is_local(full):
             # Ours, not open here, but stored or held elsewhere: it is coming (a take-over).
             if not creating and replica.sessions.find(full) is None \

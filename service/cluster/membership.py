@@ -182,6 +182,14 @@ class Membership:
             self._sub = None
         log.info("replica %s withdrew its token", self._replica_id)
 
+    async def resync(self) -> View:
+        """After the link to the router came back: the replicas live now (a liveliness get)
+        join the view, so that the view is whole before this replica owns by it again."""
+        alive = await asyncio.to_thread(self._live_now)
+        for rid in alive:
+            self._apply(rid, True)
+        return self.view
+
     def _live_now(self) -> set[str]:
         """The ids whose tokens answer a liveliness get now (blocking: run off the loop)."""
         alive = set()

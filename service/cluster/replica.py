@@ -106,6 +106,9 @@ class Replica:
         self.two_owners: set[str] = set()
         self._unfit: set[str] = set()  # records this replica cannot restore (left alone)
         self.answering = None  # the queryable of forwarded HTTP requests, once started
+        self.isolated = False  # the link to the router is down: this replica owns nothing
+        self._transports = None
+        self._rejoining: asyncio.Task | None = None
 
     # --- life cycle ---------------------------------------------------------------------
     async def start(self) -> View:
@@ -123,7 +126,8 @@ class Replica:
         except BaseException:
             await asyncio.to_thread(self._owner_sub.undeclare)
             raise
-        self.bridge.placement = self.sessions.placement = self.membership
+        self._transports = self.z.info.declare_transport_events_listener(self._on_transport)
+        self.bridge.placement = self.sessions.placement = self
         self._task = self._loop.create_task(self._reconcile_forever())
         return view
 
@@ -148,6 +152,9 @@ class Replica:
         self.state.release(list(self._tokens))
         for sid in list(self._tokens):
             self._undeclare(sid)
+        if self._transports is not None:
+            self._transports.undeclare()
+            self._transports = None
         await self.membership.close()
         if self._owner_sub is not None:
             await asyncio.to_thread(self._owner_sub.undeclare)
@@ -172,7 +179,55 @@ class Replica:
         v = self.membership.view
         return {"replica": self.replica_id, "epoch": v.epoch, "members": sorted(v.members),
                 "digest": v.digest, "owned": len(self._tokens), "taking": len(self._holding),
-                "ready": self.ready}
+                "isolated": self.isolated, "ready": self.ready and not self.isolated}
+
+    # --- Placement (the core's question), isolation --------------------------------------
+    @property
+    def epoch(self) -> int:
+        return self.membership.epoch
+
+    def owner(self, session_id: str) -> str:
+        return self.membership.owner(session_id)
+
+    def is_local(self, session_id: str) -> bool:
+        """Ours by the view, unless the router link is down: alone in its view, an isolated
+        replica would claim every session; it owns none until the link is back."""
+        return not self.isolated and self.membership.is_local(session_id)
+
+    def _on_transport(self, event) -> None:
+        """Zenoh thread: the transport to the router opened or closed."""
+        if event.transport.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        up = event.kind == zenoh.SampleKind.PUT
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._router_link, up)
+
+    def _router_link(self, up: bool) -> None:
+        if not up:
+            if not self.isolated:
+                self.isolated = True
+                log.error("replica %s: lost the router; owning no session (its sessions are "
+                          "snapshotted and released) until the link is back", self.replica_id)
+            self._wake.set()
+        elif self.isolated:
+            task = self._loop.create_task(self._rejoin())
+            self._rejoining = task  # kept: a task nobody holds may be collected
+
+    async def _rejoin(self) -> None:
+        """The link is back: the view made whole again (the others' tokens) before this
+        replica owns by it, or it would claim every session for a moment."""
+        try:
+            view = await self.membership.resync()
+            for sid, rid in await asyncio.to_thread(self._owners_now):  # theirs, too
+                self._owners.setdefault(sid, set()).add(rid)
+        except Exception:
+            log.exception("replica %s: resync after the router came back failed",
+                          self.replica_id)
+            return
+        self.isolated = False
+        log.warning("replica %s: the router is back; owning by the view %s again",
+                    self.replica_id, sorted(view.members))
+        self._wake.set()
 
     # --- callbacks ----------------------------------------------------------------------
     def _on_change(self, view: View, joined: frozenset[str], left: frozenset[str]) -> None:
@@ -261,25 +316,24 @@ class Replica:
             self.ready = True
 
     async def _reconcile(self) -> None:
-        m = self.membership
         if time.monotonic() - self._known_at > KNOWN_REFRESH_S:
             self._known = await asyncio.to_thread(self.state.stored_ids)
             self._known_at = time.monotonic()
         open_ids = {s.id for s in self.sessions.values() if not s.closed}
         # Sessions this replica should own but does not hold: take them.
         for sid in (self._known | set(self._owners)) - open_ids:
-            if m.is_local(sid):
+            if self.is_local(sid):
                 self._admit(sid)
         # Held sessions no longer ours (the view moved on): their samples stay in the ring.
-        for sid in [x for x in self._holding if not m.is_local(x)]:
+        for sid in [x for x in self._holding if not self.is_local(x)]:
             del self._holding[sid]
             self.bridge.held.discard(sid)
         await self._release([s for s in self.sessions.values()
-                             if not s.closed and not m.is_local(s.id)])
+                             if not s.closed and not self.is_local(s.id)])
         await self._take()
         # Owner tokens follow what is open here (created, deleted, evicted).
         for s in self.sessions.values():
-            if not s.closed and m.is_local(s.id):
+            if not s.closed and self.is_local(s.id):
                 self._declare(s.id)
         for sid in [x for x in self._tokens if self.sessions.find(x) is None]:
             self._undeclare(sid)
