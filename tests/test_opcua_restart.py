@@ -107,16 +107,17 @@ def test_a_service_restart_loses_no_tick_and_sends_none_twice(tmp_path, plant, h
         svc.stop()
 
 
-def _check_service_restart(plant, svc, away: list[float]) -> None:
+def _check_service_restart(plant, svc, away: list[float], over_zenoh: bool = False) -> None:
     writes = plant.estimates(0)
     segments = _segments([w["k"] for w in writes])
     assert all(seg == list(range(len(seg))) for seg in segments)
     assert len(segments) == 2  # the service lost the session: created again, same id
     s = plant.status(0)
     # Lost nothing the buffer could hold, sent nothing twice: one estimate per sampled tick.
-    assert s["dropped"] == 0 and s["unanswered"] == 0
+    assert s["dropped"] == 0 and s["unanswered"] == 0 and s["refused"] == 0
     assert s["samples"] == s["answered"] == len(writes)
-    assert s["session_recreated"] >= 1
+    # Over REST the bridge creates the session again; over Zenoh its next sample does.
+    assert (s["session_recreated"] >= 1) != over_zenoh
     # In order: the ticks buffered while the service was away were sent late, in order,
     # each of the plant's samples of that time among them.
     times = [w["source_time"] for w in writes]
@@ -126,7 +127,7 @@ def _check_service_restart(plant, svc, away: list[float]) -> None:
     new = writes[-len(segments[-1]):]
     assert session_k(svc.url, "restart-0") == new[-1]["k"]
     U, Y = reconstruct(plant, 0, new)
-    ref = post_direct(svc.url, "ekf", U, Y, session="direct-service-restart")
+    ref = post_direct(svc.url, "ekf", U, Y, session=f"direct-restart-{over_zenoh}")
     np.testing.assert_array_equal([[w["X2_hat"], w["P2_hat"]] for w in new],
                                   [r["x_hat"] for r in ref])
 
@@ -155,22 +156,7 @@ def test_over_zenoh_a_service_restart_loses_no_tick_and_sends_none_twice(tmp_pat
     finally:
         assert bridge.stop() == 0, bridge.log()
     try:
-        writes = plant.estimates(0)
-        segments = _segments([w["k"] for w in writes])
-        assert len(segments) == 2 and all(seg == list(range(len(seg))) for seg in segments)
-        s = plant.status(0)
-        assert s["dropped"] == 0 and s["unanswered"] == 0 and s["refused"] == 0
-        assert s["samples"] == s["answered"] == len(writes)
-        times = [w["source_time"] for w in writes]
-        assert times == sorted(times)
-        for t in away:
-            assert any(abs(x - t) < 5e-4 for x in times), "a sample of the outage is missing"
-        new = writes[-len(segments[-1]):]
-        assert session_k(svc.url, "restart-0") == new[-1]["k"]
-        U, Y = reconstruct(plant, 0, new)
-        ref = post_direct(svc.url, "ekf", U, Y, session="direct-zenoh-restart")
-        np.testing.assert_array_equal([[w["X2_hat"], w["P2_hat"]] for w in new],
-                                      [r["x_hat"] for r in ref])
+        _check_service_restart(plant, svc, away, over_zenoh=True)
     finally:
         svc.stop()
 
