@@ -206,7 +206,7 @@ class Forwarding:
                                for k, v in scope["headers"] if k in _KEPT_HEADERS],
                    "client": list(scope["client"]) if scope.get("client") else None,
                    "body": base64.b64encode(body).decode(), "from": replica.replica_id}
-        answer = await asyncio.to_thread(self._ask, replica.z, to, json.dumps(request))
+        answer = await self._ask(replica.z, to, json.dumps(request))
         if answer is None:
             await _retry_later(send, f"the owner of session {full!r}, replica {to}, did not "
                                      "answer: retry in 1 s")
@@ -217,13 +217,45 @@ class Forwarding:
                     base64.b64decode(answer["body"]))
 
     @staticmethod
-    def _ask(z: zenoh.Session, to: str, payload: str) -> dict | None:
-        """Blocking: the owner's answer, or None (no answer in time, or a broken one)."""
-        for reply in z.get(http_key(to), payload=payload, timeout=TIMEOUT_S):
+    async def _ask(z: zenoh.Session, to: str, payload: str) -> dict | None:
+        """The owner's answer, or None (no answer in time, or a broken one).
+
+        Not a blocking get in a worker thread: the loop's default pool has min(32, cores + 4)
+        threads, and with replicas forwarding to each other every thread of each could wait
+        on an answer that needs a thread of the other (to send its reply): a deadlock until
+        the timeout (16 concurrent forwarded requests on 2 cores hung for 10 s and more,
+        measured by ``benchmarks.cluster``). The reply and the query's end arrive as Zenoh
+        callbacks instead, handed to the loop.
+        """
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future = loop.create_future()
+
+        def settle(value: bytes | None) -> None:
+            if not done.done():
+                done.set_result(value)
+
+        def on_reply(reply) -> None:  # a Zenoh thread
             if reply.ok is not None:
-                with contextlib.suppress(ValueError, KeyError):
-                    return json.loads(reply.ok.payload.to_bytes())
-        return None
+                with contextlib.suppress(RuntimeError):  # the loop is closed
+                    loop.call_soon_threadsafe(settle, reply.ok.payload.to_bytes())
+
+        def on_end() -> None:  # a Zenoh thread: no (more) replies
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle, None)
+
+        z.get(http_key(to), zenoh.handlers.Callback(on_reply, on_end), payload=payload,
+              timeout=TIMEOUT_S)
+        try:
+            raw = await asyncio.wait_for(done, TIMEOUT_S + 1.0)
+        except TimeoutError:
+            return None
+        if raw is None:
+            return None
+        try:
+            answer = json.loads(raw)
+            return answer if {"status", "headers", "body"} <= set(answer) else None
+        except (ValueError, TypeError):
+            return None
 
 
 class Answering:
@@ -263,7 +295,10 @@ class Answering:
                    "body": base64.b64encode(json.dumps(
                        {"error": "invalid_input",
                         "detail": "malformed forwarded request"}).encode()).decode()}
-        await asyncio.to_thread(query.reply, query.key_expr, json.dumps(out))
+        # On the loop: a reply is queued by Zenoh, not sent while we wait; a worker thread per
+        # reply would compete for the pool with everything else the loop hands to threads.
+        query.reply(query.key_expr, json.dumps(out))
+        del query  # its end (the "final" message) goes when the last reference does
 
     async def _run(self, req: dict) -> tuple[int, list[list[str]], bytes]:
         headers = [(k.encode("latin-1").lower(), v.encode("latin-1"))
