@@ -6,12 +6,18 @@ estimates (what the dashboard plots) and its filter's snapshot (``Backend.snapsh
 and numpy arrays). :func:`encode` turns it into a JSON header and one blob of the arrays' raw
 bytes (float64 stays bit for bit); :func:`decode` checks every length and shape on the way
 back and raises :class:`RecordError` saying what is wrong.
+
+Most of a record is rows of samples: the ring (what the dashboard plots) and, for the
+meta-filter, its window of raw samples, one row per sample, the newest at ``k``. Between two
+snapshots a session gains a few rows and keeps the others as they were, so a store may keep
+those arrays as rows keyed by ``k`` and write only the new ones: :func:`split` takes them out
+of a record (:class:`Rows`), :func:`join` puts them back, checking that every row is there.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -138,3 +144,95 @@ def decode(session_id: str, tenant: str | None, backend: str, k: int, snapshot_a
                          n_outside_support=int(v["n_outside_support"]), last=v["last"],
                          ring=ring, filter=v["filter"], snapshot_at=float(snapshot_at),
                          model_digest=model_digest, tenant=tenant, extra=v["extra"])
+
+
+# --- rows: the arrays that grow by one row per sample ----------------------------------------
+# (path in the record, columns): the ring, and the meta-filter's window of raw samples
+# (MetaFilterEngine.state_of's "recent"). Each ends at the record's k: its row j is sample
+# k - len + 1 + j, and a row never changes once the sample is applied.
+ROLLING = (("ring", 8), ("filter.recent", 3))
+
+
+@dataclass
+class Rows:
+    """The rolling arrays of one record: ``arrays[i]`` (the path and columns of
+    ``layout[i]``) holds samples ``k - len + 1 .. k``."""
+
+    layout: list[tuple[str, int, int]]  # (path, columns, rows) per array taken out
+    arrays: list[np.ndarray]
+    k: int  # the record's: the newest sample of every array
+
+    def __len__(self) -> int:
+        return max((n for _, _, n in self.layout), default=0)
+
+    def first_k(self) -> dict[str, int]:
+        """Per array, the oldest sample it holds."""
+        return {path: self.k - n + 1 for path, _, n in self.layout}
+
+    def block(self, start: int) -> np.ndarray:
+        """Samples ``start .. k`` as rows of every array's columns side by side (an array
+        that does not reach back to a sample leaves NaN in its columns): ``(k - start + 1,
+        sum of columns)`` float64."""
+        out = np.full((self.k - start + 1, sum(c for _, c, _ in self.layout)), np.nan)
+        c = 0
+        for (_, cols, n), a in zip(self.layout, self.arrays, strict=True):
+            lo = max(start, self.k - n + 1)  # its oldest sample in the block
+            if lo <= self.k:
+                out[lo - start:, c:c + cols] = a[lo - (self.k - n + 1):]
+            c += cols
+        return out
+
+
+def _get(rec: SessionRecord, path: str) -> Any:
+    if path == "ring":
+        return rec.ring
+    key = path.split(".", 1)[1]
+    return rec.filter.get(key) if isinstance(rec.filter, dict) else None
+
+
+def split(rec: SessionRecord) -> tuple[SessionRecord, Rows]:
+    """The record without its rolling arrays (each left with 0 rows) and those arrays. An
+    array that is not 2-D float64 of its columns stays in the record."""
+    layout, parts, taken = [], [], {}
+    for path, cols in ROLLING:
+        a = _get(rec, path)
+        if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 2 \
+                and a.shape[1] == cols:
+            layout.append((path, cols, len(a)))
+            parts.append(a)
+            taken[path] = np.zeros((0, cols))
+    base = replace(rec, ring=taken.get("ring", rec.ring))
+    if "filter.recent" in taken:
+        base.filter = {**rec.filter, "recent": taken["filter.recent"]}
+    return base, Rows(layout, parts, rec.k)
+
+
+def join(base: SessionRecord, layout: list, ks: np.ndarray, block: np.ndarray) -> SessionRecord:
+    """``base`` with its rolling arrays back from the stored rows (``ks``: their samples,
+    ascending; ``block``: the rows). :class:`RecordError` if a row it needs is missing."""
+    sid = base.session_id
+    try:
+        layout = [(str(p), int(c), int(n)) for p, c, n in layout]
+    except (TypeError, ValueError):
+        raise RecordError(f"session {sid!r}: its row layout is malformed") from None
+    known = dict(ROLLING)
+    if any(known.get(p) != c or n < 0 for p, c, n in layout) or \
+            block.shape[1] != sum(c for _, c, _ in layout):
+        raise RecordError(f"session {sid!r}: its row layout {layout} is not this service's")
+    n = max((n for _, _, n in layout), default=0)
+    need = np.arange(base.k - n + 1, base.k + 1)
+    have = ks[max(0, len(ks) - n):] if n else ks[:0]
+    if len(have) != n or not np.array_equal(have, need):
+        raise RecordError(f"session {sid!r}: rows of its samples {need[0] if n else 0}.."
+                          f"{base.k} are missing (truncated)")
+    rows = block[len(block) - n:]
+    filter_ = dict(base.filter) if isinstance(base.filter, dict) else base.filter
+    ring, c = base.ring, 0
+    for path, cols, m in layout:
+        a = rows[n - m:, c:c + cols].copy()
+        c += cols
+        if path == "ring":
+            ring = a
+        elif isinstance(filter_, dict):
+            filter_[path.split(".", 1)[1]] = a
+    return replace(base, ring=ring, filter=filter_)
