@@ -16,6 +16,7 @@ of a record (:class:`Rows`), :func:`join` puts them back, checking that every ro
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -52,13 +53,17 @@ class SessionRecord:
 # a snapshot round encodes a few arrays per session for a thousand sessions, in a thread that
 # holds the GIL the event loop needs meanwhile.
 _DTYPE_NAMES = {np.dtype(name): name for name in DTYPES}
-_PLAIN = (str, float, int, type(None))  # bool is an int
+_PLAIN = frozenset((str, float, int, bool, type(None)))  # by exact type: a subclass is packed
 
 
 def _pack(value: Any, blobs: list[bytes], offset: list[int]) -> Any:
     """``value`` with every numpy array replaced by a descriptor of its bytes in the blob."""
-    if type(value) in _PLAIN or isinstance(value, bool):
+    t = type(value)
+    if t in _PLAIN:
         return value
+    if t is dict:  # plain values inline: a call per value is most of the encoding's time
+        return {k if type(k) is str else str(k):
+                v if type(v) in _PLAIN else _pack(v, blobs, offset) for k, v in value.items()}
     if isinstance(value, np.ndarray):
         a = np.ascontiguousarray(value)
         name = _DTYPE_NAMES.get(a.dtype)
@@ -173,6 +178,10 @@ class Rows:
         """Samples ``start .. k`` as rows of every array's columns side by side (an array
         that does not reach back to a sample leaves NaN in its columns): ``(k - start + 1,
         sum of columns)`` float64."""
+        if all(start >= self.k - n + 1 for _, _, n in self.layout):  # the usual: new rows
+            return np.concatenate([a[start - (self.k - n + 1):]
+                                   for (_, _, n), a in zip(self.layout, self.arrays, strict=True)],
+                                  axis=1)
         out = np.full((self.k - start + 1, sum(c for _, c, _ in self.layout)), np.nan)
         c = 0
         for (_, cols, n), a in zip(self.layout, self.arrays, strict=True):
@@ -201,7 +210,8 @@ def split(rec: SessionRecord) -> tuple[SessionRecord, Rows]:
             layout.append((path, cols, len(a)))
             parts.append(a)
             taken[path] = np.zeros((0, cols))
-    base = replace(rec, ring=taken.get("ring", rec.ring))
+    base = copy.copy(rec)  # (dataclasses.replace costs 10 us: it runs __init__ again)
+    base.ring = taken.get("ring", rec.ring)
     if "filter.recent" in taken:
         base.filter = {**rec.filter, "recent": taken["filter.recent"]}
     return base, Rows(layout, parts, rec.k)
