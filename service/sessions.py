@@ -83,7 +83,9 @@ class Ring:
     def array(self) -> np.ndarray:
         """(len, 8) copy, oldest first."""
         n, i = len(self._a), self._count % len(self._a)
-        return self._a[:self._count].copy() if self._count < n else np.roll(self._a, -i, 0)
+        if self._count < n:
+            return self._a[:self._count].copy()
+        return np.concatenate((self._a[i:], self._a[:i]))  # (np.roll: the same, 2x slower)
 
     def last(self) -> np.ndarray:
         """The newest row (8,) (a view); only when ``len(self) > 0``."""

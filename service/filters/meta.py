@@ -86,9 +86,13 @@ class MetaStream:
 
     def recent(self, m: int) -> np.ndarray:
         """The latest m samples (m <= min(n_seen, n_ctx)), oldest first: (m, 3)."""
-        n_ctx = len(self.history)
-        idx = (np.arange(self.n_seen - m, self.n_seen)) % n_ctx
-        return self.history[idx]
+        n_ctx, end = len(self.history), self.n_seen % len(self.history)
+        start = (self.n_seen - m) % n_ctx
+        if m == 0:
+            return self.history[:0].copy()
+        if start < end or end == 0:  # one slice (copied), else two (a fancy index is 3x slower)
+            return self.history[start:end or n_ctx].copy()
+        return np.concatenate((self.history[start:], self.history[:end]))
 
 
 def _check_sample(u, y) -> np.ndarray:
