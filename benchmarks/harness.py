@@ -51,15 +51,21 @@ class Uvicorn:
                 self.proc.wait()
 
 
-def start_uvicorn(app: str, log: Path, ready: str = "/healthz", **env: str) -> Uvicorn:
-    """``uvicorn app`` on a free loopback port with ``env`` added to the environment; returns
-    once GET ``ready`` answers (its log goes to ``log``)."""
+def pinned(cpus: set[int] | None) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that runs the child on ``cpus`` only (None: anywhere)."""
+    return None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
+
+
+def start_uvicorn(app: str, log: Path, ready: str = "/healthz", cpus: set[int] | None = None,
+                  **env: str) -> Uvicorn:
+    """``uvicorn app`` on a free loopback port with ``env`` added to the environment (on
+    ``cpus`` only, if given); returns once GET ``ready`` answers (its log goes to ``log``)."""
     port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
          "--log-level", "warning", "--no-access-log", "--timeout-graceful-shutdown", "5"],
         cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **env},
-        stdout=log.open("wb"), stderr=subprocess.STDOUT)
+        stdout=log.open("wb"), stderr=subprocess.STDOUT, preexec_fn=pinned(cpus))
     server = Uvicorn(f"http://127.0.0.1:{port}", proc)
 
     def up() -> bool:
@@ -78,9 +84,9 @@ def start_uvicorn(app: str, log: Path, ready: str = "/healthz", **env: str) -> U
     return server
 
 
-def start_service(log_dir: Path, **env: str) -> Uvicorn:
-    """``service.app:app`` with ``EVAP_*`` ``env``; Zenoh (unless ``EVAP_ZENOH=off``) listens
-    on a free loopback port of its own."""
+def start_service(log_dir: Path, cpus: set[int] | None = None, **env: str) -> Uvicorn:
+    """``service.app:app`` with ``EVAP_*`` ``env`` (on ``cpus`` only, if given); Zenoh (unless
+    ``EVAP_ZENOH=off``) listens on a free loopback port of its own."""
     endpoint = None
     if env.get("EVAP_ZENOH", "on") != "off":
         endpoint = env.setdefault("EVAP_ZENOH_LISTEN", f"tcp/127.0.0.1:{free_port()}")
@@ -88,6 +94,6 @@ def start_service(log_dir: Path, **env: str) -> Uvicorn:
     # Snapshots on, as by default, but in a state file of its own: the default file in the
     # working directory would be shared by services run side by side, and kept across runs.
     env.setdefault("EVAP_STATE", f"sqlite:///{Path(log_dir).resolve() / name}.sqlite")
-    server = start_uvicorn("service.app:app", log_dir / f"{name}.log", **env)
+    server = start_uvicorn("service.app:app", log_dir / f"{name}.log", cpus=cpus, **env)
     server.zenoh_endpoint = endpoint
     return server

@@ -27,9 +27,12 @@ services (the same settings, Zenoh on in both, but the keys file) and alternates
 on, a file of 100 keys), and ``auth_check_share_of_request``, what it adds to a request as a
 share of a keys-off request's time (the legs' noise is larger than 5 %: this says what the
 keys themselves cost). The Zenoh legs run on the service
-without keys (HTTP keys play no part there).
+without keys (HTTP keys play no part there). ``--pin`` runs the services on CPU 0 and wrk on
+CPU 1: on two cores, a leg's rate then depends less on how the scheduler shares them.
 
     python -m benchmarks.load --backends ekf --keys both --seconds 10 --no-zenoh
+    python -m benchmarks.load --backends ekf --keys both --keys-rounds 8 --seconds 10 \
+        --no-zenoh --pin
 
 The meta-filter needs a model: ``--model`` (default the shipped ``models/meta_filter.pt``);
 if it is missing, an untrained model of ``--preset`` (the shipped architecture) is exported
@@ -56,7 +59,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from benchmarks.harness import ROOT, start_service, start_uvicorn, wait_for
+from benchmarks.harness import ROOT, pinned, start_service, start_uvicorn, wait_for
 from clients.subscribe import peer_config
 
 N_SESSIONS = 64
@@ -111,7 +114,7 @@ def _applied(http: httpx.Client, backend: str, transport: str) -> float:
 
 
 def bench_http(url: str, backend: str, seconds: float, threads: int,
-               key: str | None = None) -> dict:
+               key: str | None = None, cpus: set[int] | None = None) -> dict:
     headers = {"Authorization": f"Bearer {key}"} if key else {}
     with httpx.Client(base_url=url, timeout=30.0, headers=headers) as http:
         ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
@@ -124,7 +127,8 @@ def bench_http(url: str, backend: str, seconds: float, threads: int,
                            "headers": _lua_headers(key)})
         cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
                "-s", f.name, url]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                             preexec_fn=pinned(cpus)).stdout
         os.unlink(f.name)
         applied = _applied(http, backend, "http") - before
         for sid in ids:
@@ -137,14 +141,16 @@ def bench_http(url: str, backend: str, seconds: float, threads: int,
             "p50_ms": _ms(lat["50"]), "p99_ms": _ms(lat["99"]),
             "non_2xx": int(non2xx.group(1)) if non2xx else 0, "samples_applied": applied,
             "sessions": N_SESSIONS, "connections": N_SESSIONS, "wrk_threads": threads,
-            "seconds": seconds, "command": " ".join(cmd[:-3] + ["-s", "post.lua", url])}
+            "seconds": seconds, "command": " ".join(cmd[:-3] + ["-s", "post.lua", url]),
+            "wrk_cpus": None if cpus is None else sorted(cpus)}
 
 
-def bench_baseline(seconds: float, threads: int, log_dir: Path) -> dict:
+def bench_baseline(seconds: float, threads: int, log_dir: Path, pin: dict | None = None) -> dict:
     """wrk on :mod:`benchmarks.trivial_app` (parse a sample, answer a constant): the ceiling
     uvicorn + FastAPI give on this machine right now."""
+    pin = pin or {}
     server = start_uvicorn("benchmarks.trivial_app:app", log_dir / "trivial.log",
-                           ready="/docs")
+                           ready="/docs", cpus=pin.get("service"))
     try:
         body = json.dumps(sample_bodies(1, 0)[0])
         with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as f:
@@ -152,7 +158,8 @@ def bench_baseline(seconds: float, threads: int, log_dir: Path) -> dict:
                            "headers": _lua_headers(None)})
         cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
                "-s", f.name, server.url]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                             preexec_fn=pinned(pin.get("client"))).stdout
         os.unlink(f.name)
     finally:
         server.stop()
@@ -290,7 +297,7 @@ def bench_keys(url_off: str, url_on: str, key: str, key_file: Path, backend: str
             print(f"{label}: HTTP with wrk for {a.seconds:g} s, keys {mode} "
                   f"({r + 1}/{a.keys_rounds}) ...", file=sys.stderr)
             legs[mode].append(bench_http(url, backend, a.seconds, a.wrk_threads,
-                                         key if mode == "on" else None))
+                                         key if mode == "on" else None, a.pin.get("client")))
     med = {mode: float(np.median([leg["samples_per_s"] for leg in runs]))
            for mode, runs in legs.items()}
     pairs = [on["samples_per_s"] / off["samples_per_s"]
@@ -351,6 +358,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="HTTP legs without access keys, with them, or both alternated")
     ap.add_argument("--keys-rounds", type=int, default=2,
                     help="--keys both: wrk legs of each, alternated (default: %(default)s)")
+    ap.add_argument("--pin", action="store_true",
+                    help="services on CPU 0 only, wrk on CPU 1 only (a 2-core machine: the "
+                         "legs then do not share a core's scheduling with the load generator)")
     ap.add_argument("--microbatch-ms", default="2")
     ap.add_argument("--threads", default="1", help="EVAP_THREADS (torch) of the service")
     ap.add_argument("--kv-cache", default="float32",
@@ -358,6 +368,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "(float32 is reported as meta_filter, others as meta_filter@DTYPE)")
     ap.add_argument("--json", default=None, help="write the results here too")
     a = ap.parse_args(argv)
+    a.pin = {"service": {0}, "client": {1}} if a.pin else {}
 
     model, model_note = Path(a.model), "shipped"
     tmp = Path(tempfile.mkdtemp(prefix="evap-load-"))
@@ -372,12 +383,13 @@ def main(argv: list[str] | None = None) -> dict:
                        "loadavg_before": os.getloadavg()},
            "model": {"path": str(model), "note": model_note},
            "settings": {"EVAP_MICROBATCH_MS": a.microbatch_ms, "EVAP_THREADS": a.threads,
-                        "keys": a.keys},
+                        "keys": a.keys,
+                        "pinned": {k: sorted(v) for k, v in a.pin.items()} or None},
            "backends": {}}
     if not a.no_http:
         print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...",
               file=sys.stderr)
-        out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads, tmp)
+        out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads, tmp, a.pin)
     kv_caches = [kv.strip() for kv in a.kv_cache.split(",") if kv.strip()]
     runs = [(backend, kv) for backend in backends
             for kv in (kv_caches if backend == "meta_filter" else ["float32"])]
@@ -391,10 +403,11 @@ def main(argv: list[str] | None = None) -> dict:
         env = dict(EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
                    EVAP_MICROBATCH_MS=a.microbatch_ms, EVAP_THREADS=a.threads,
                    EVAP_MAX_SESSIONS="512", EVAP_KV_CACHE=kv_cache)
-        server = start_service(tmp, EVAP_ZENOH="on", **env)
+        cpus = a.pin.get("service")
+        server = start_service(tmp, cpus=cpus, EVAP_ZENOH="on", **env)
         # the same settings, Zenoh included (it publishes every estimate), but the keys file
-        keyed = start_service(tmp, EVAP_ZENOH="on", EVAP_API_KEYS=str(tmp / "keys.txt"),
-                              **env) if key else None
+        keyed = start_service(tmp, cpus=cpus, EVAP_ZENOH="on",
+                              EVAP_API_KEYS=str(tmp / "keys.txt"), **env) if key else None
         res = {}
         try:
             if not a.no_http and a.keys == "both":
@@ -404,8 +417,8 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"{label}: HTTP with wrk for {a.seconds:g} s (keys {a.keys}) ...",
                       file=sys.stderr)
                 url = keyed.url if key else server.url
-                res["http"] = {**bench_http(url, backend, a.seconds, a.wrk_threads, key),
-                               "keys": a.keys}
+                res["http"] = {**bench_http(url, backend, a.seconds, a.wrk_threads, key,
+                                            a.pin.get("client")), "keys": a.keys}
             if not a.no_zenoh:
                 print(f"{label}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed "
                       f"and {a.burst_runs} bursts ...", file=sys.stderr)
