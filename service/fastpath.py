@@ -42,7 +42,7 @@ def _session_id(scope: Scope) -> str | None:
     return sid if sid and "/" not in sid else None
 
 
-async def _body(receive: Receive) -> bytes | None:
+async def read_body(receive: Receive) -> bytes | None:
     """The whole request body, or None if the client went away first."""
     chunks = []
     while True:
@@ -78,7 +78,7 @@ class SamplesFastPath:
             return
         try:
             who = authorize(scope, scope["app"].state.access, Role.writer)
-            raw = await _body(receive)
+            raw = await read_body(receive)
             if raw is None:
                 return
             payload = await apply_samples(store, sid, raw, who.scope)

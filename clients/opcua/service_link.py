@@ -87,8 +87,24 @@ class _UncertainError(Exception):
     """The request may have been applied: read the session back before resending."""
 
 
+class Outbox:
+    """The bounded outbox of a plant's session, over either link: ``buffer`` ticks at most,
+    counting what is waiting for an answer (``buffered``), the oldest dropped and counted."""
+
+    def enqueue(self, p: Pending) -> None:
+        self.outbox.append(p)
+        self._trim()
+        self.counters.queued += 1
+        self._wake.set()
+
+    def _trim(self) -> None:
+        while self.buffered > self.cfg.buffer and self.outbox:
+            self.outbox.popleft()
+            self.counters.dropped += 1
+
+
 @dataclass
-class PlantSession:
+class PlantSession(Outbox):
     plant: PlantMap
     cfg: BridgeConfig
     http: httpx.AsyncClient
@@ -118,12 +134,6 @@ class PlantSession:
     @property
     def buffered(self) -> int:
         return len(self.outbox) + len(self._inflight)
-
-    def enqueue(self, p: Pending) -> None:
-        self.outbox.append(p)
-        self._trim()
-        self.counters.queued += 1
-        self._wake.set()
 
     async def run(self) -> None:
         """Send the outbox for ever (cancel to stop); never raises."""
@@ -219,11 +229,6 @@ class PlantSession:
         self._inflight = []
         self.outbox.extendleft(reversed(batch))
         self._trim()
-
-    def _trim(self) -> None:
-        while len(self.outbox) + len(self._inflight) > self.cfg.buffer and self.outbox:
-            self.outbox.popleft()
-            self.counters.dropped += 1
 
     # --- the session ------------------------------------------------------------------------
 

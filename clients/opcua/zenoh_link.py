@@ -43,6 +43,7 @@ import zenoh
 from clients.opcua.mapfile import BridgeConfig, PlantMap
 from clients.opcua.service_link import (
     Answer,
+    Outbox,
     Pending,
     ServiceHealth,
     SessionCounters,
@@ -100,7 +101,7 @@ class ZenohService:
 
 
 @dataclass
-class ZenohPlantSession:
+class ZenohPlantSession(Outbox):
     plant: PlantMap
     cfg: BridgeConfig
     zenoh_service: ZenohService
@@ -137,14 +138,6 @@ class ZenohPlantSession:
     @property
     def buffered(self) -> int:
         return len(self.outbox) + len(self._waiting)
-
-    def enqueue(self, p: Pending) -> None:
-        self.outbox.append(p)
-        while len(self.outbox) + len(self._waiting) > self.cfg.buffer and self.outbox:
-            self.outbox.popleft()
-            self.counters.dropped += 1
-        self.counters.queued += 1
-        self._wake.set()
 
     def close(self) -> None:
         for x in (*self._subs, *([self._pub] if self._pub is not None else [])):

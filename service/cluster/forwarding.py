@@ -20,7 +20,8 @@ The owner checks the key again (the ``Authorization`` header travels with the re
 queryable answers any Zenoh participant the router lets query ``evap/@replicas/*/http``:
 give the router an access-control rule that only replicas may (docs/cluster.md).
 
-May import Zenoh, the core's access and error modules, and the standard library.
+May import Zenoh, the core's access and error modules, the fast path's body reader, and
+the standard library.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import zenoh
 from service.access import Role, authorize
 from service.access.tenancy import namespaced
 from service.errors import EvapError
+from service.fastpath import read_body
 
 if TYPE_CHECKING:
     from starlette.types import ASGIApp, Receive, Scope, Send
@@ -70,17 +72,6 @@ def path_session(scope: Scope) -> str | None:
     if not sid or rest == "events":
         return None
     return sid
-
-
-async def _read_body(receive: Receive) -> bytes | None:
-    chunks = []
-    while True:
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            return None
-        chunks.append(message.get("body", b""))
-        if not message.get("more_body", False):
-            return b"".join(chunks)
 
 
 async def _send(send: Send, status: int, headers: list[tuple[bytes, bytes]],
@@ -145,7 +136,7 @@ class Forwarding:
                      send: Send) -> None:
         """``POST /sessions``: with a ``session_id``, where that session will live (forwarded
         like any request of it); without one, here, under an id this replica owns."""
-        body = await _read_body(receive)
+        body = await read_body(receive)
         if body is None:
             return
         try:
@@ -196,7 +187,7 @@ class Forwarding:
             await _retry_later(send, f"session {full!r} is moving between replicas: retry in "
                                      "1 s")
             return
-        body = await _read_body(receive)
+        body = await read_body(receive)
         if body is None:
             return
         to = placement.owner(full)
