@@ -51,7 +51,7 @@ import redis
 from redis.exceptions import RedisError, ResponseError
 
 from service.state.record import SCHEMA_VERSION, RecordError, SessionRecord, decode, encode
-from service.state.store import Opened, StateFileError
+from service.state.store import Opened, StateFileError, paced
 
 log = logging.getLogger("evap.state")
 
@@ -302,7 +302,7 @@ class RedisStore:
         for sid in deleted:
             keys += [_sess(sid), _gen(sid)]
             args += [sid, gens.get(sid, 0)]
-        for r in records:
+        for r in paced(records):
             header, blob = encode(r)
             keys += [_sess(r.session_id), _gen(r.session_id)]
             args += [r.session_id, gens.get(r.session_id, 0), r.tenant or "", r.backend,

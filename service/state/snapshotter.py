@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("evap.state")
 
-CHUNK = 64  # sessions copied between two turns of the event loop
+CHUNK = 16  # sessions copied between two turns of the event loop (about 0.25 ms of copying)
 AFTER_ROUND_TIMEOUT_S = 5.0  # how long a copy waits for a round that holds its session
 
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from service.state.record import RecordError, SessionRecord, decode, encode, join, split
-from service.state.store import Opened, StateFileError
+from service.state.store import Opened, StateFileError, paced
 
 log = logging.getLogger("evap.state")
 
@@ -281,7 +281,7 @@ class SQLiteStore:
             if prev is not None:
                 gone.extend((c[0],) for c in prev.chunks)
         sessions, appended, rowid = [], [], self._next_rowid
-        for r in records:
+        for r in paced(records):
             base, rows = split(r)
             header, blob = encode(base)
             sessions.append((r.session_id, r.tenant, r.backend, r.k, r.snapshot_at,

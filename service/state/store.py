@@ -10,11 +10,31 @@ methods, and a handoff's (claim, load) beside them.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 from service.state.record import SessionRecord
+
+T = TypeVar("T")
+PAUSE_S = 0.0001  # the state thread's pause after each record it encodes [s]
+
+
+def paced(records: Iterable[T]) -> Iterator[T]:
+    """``records``, with a short sleep after each: what a store's ``write`` loops over while
+    it splits and encodes records in the state thread.
+
+    That work is Python and holds the GIL. The event loop releases the GIL at every socket
+    call and then waits up to the interpreter's switch interval (5 ms) to get it back, once
+    per call (the GIL's convoy effect), so a round of 1000 records made a few requests wait
+    for dozens of such turns: HTTP p99 65-72 ms with snapshots against 26 ms without
+    (``python -m benchmarks.state``). Sleeping hands the GIL back each time, at about 0.1 ms
+    a record in the round's length (``evap_snapshot_seconds``), nothing on the loop's."""
+    for r in records:
+        yield r
+        time.sleep(PAUSE_S)
 
 
 class StateFileError(RuntimeError):
