@@ -53,11 +53,13 @@ class Server:
         return self.proc.returncode
 
 
-def start_server(log_dir: Path, wrap: list[str] | None = None, **env: str) -> Server:
+def start_server(log_dir: Path, wrap: list[str] | None = None,
+                 uvicorn_args: list[str] | None = None, **env: str) -> Server:
     """``uvicorn service.app:app`` in a subprocess on a free port, with ``EVAP_*`` ``env``.
 
     Zenoh listens on its own free loopback port unless ``EVAP_ZENOH=off``. Waits for /healthz.
-    ``wrap``: a command the server's command line is appended to (e.g. ``unshare -m ...``).
+    ``wrap``: a command the server's command line is appended to (e.g. ``unshare -m ...``);
+    ``uvicorn_args``: more arguments of uvicorn (e.g. ``--log-config FILE``).
     """
     port = free_port()
     full = {"EVAP_MODEL": MISSING_MODEL, "EVAP_DEFAULT_BACKEND": "ekf",
@@ -69,7 +71,8 @@ def start_server(log_dir: Path, wrap: list[str] | None = None, **env: str) -> Se
     proc = subprocess.Popen(
         [*(wrap or []), sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
          "--port", str(port), "--log-level", "warning", "--no-access-log",
-         "--timeout-graceful-shutdown", "5"],  # an open event stream must not hold shutdown
+         "--timeout-graceful-shutdown", "5",  # an open event stream must not hold shutdown
+         *(uvicorn_args or [])],
         cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1", **full},
         stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
     server = Server(f"http://127.0.0.1:{port}", zenoh_endpoint, proc, log_path)

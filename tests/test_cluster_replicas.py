@@ -70,7 +70,22 @@ class Cluster:
                 "EVAP_SNAPSHOT_S": "0.5", "EVAP_ZENOH_LISTEN": "", **more}
 
     def replica(self, rid: str, db: int, **more: str):
-        return start_server(self.tmp, **self.replica_env(rid, db, **more))
+        return start_server(self.tmp, uvicorn_args=["--log-config", str(self.log_config())],
+                            **self.replica_env(rid, db, **more))
+
+    def log_config(self) -> Path:
+        """The replicas' logging: the handoffs (``evap.cluster`` at INFO, with times to the
+        millisecond) in each replica's log, which a failure message names."""
+        path = self.tmp / "replica-logging.json"
+        if not path.exists():
+            path.write_text(json.dumps({
+                "version": 1, "disable_existing_loggers": False,
+                "formatters": {"t": {"format": "%(asctime)s %(name)s %(levelname)s %(message)s"}},
+                "handlers": {"err": {"class": "logging.StreamHandler", "formatter": "t",
+                                     "stream": "ext://sys.stderr"}},
+                "root": {"level": "WARNING", "handlers": ["err"]},
+                "loggers": {"evap.cluster": {"level": "INFO"}}}))
+        return path
 
     def restart_router(self) -> None:
         self.router = start_router(self.tmp, self.endpoint)
@@ -155,6 +170,31 @@ class Plant:
     def close(self) -> None:
         if not self.session.is_closed():
             self.session.close()
+
+
+def wait_answered(plant: Plant, sids: list[str], last_k: int, servers: dict, ids: set[str],
+                  timeout: float, what: str) -> None:
+    """Wait until every session's last estimate is ``last_k``; on a timeout, say which are
+    behind: their last k, the owner the view ``ids`` gives them, the replica (and its epoch)
+    that answered them last; and each replica's cluster status and log."""
+    try:
+        wait_for(lambda: all(plant.ks(s)[-1:] == [last_k] for s in sids), timeout, what)
+    except TimeoutError as exc:
+        lines = []
+        for sid in sids:
+            with plant.lock:
+                m = plant.x_hat[sid][-1][1] if plant.x_hat[sid] else {}
+                ks = {x["k"] for _, x in plant.x_hat[sid]}
+            if m.get("k") != last_k:
+                gaps = sorted(set(range(min(ks, default=0), last_k + 1)) - ks)
+                lines.append(f"{sid}: last k {m.get('k')} (want {last_k}; missing "
+                             f"{gaps[:5]}{'...' if len(gaps) > 5 else ''}), owner "
+                             f"{owner(sid, ids)}, last answered by {m.get('replica')} "
+                             f"(epoch {m.get('epoch')})")
+        replicas = [f"{rid}: {cluster_status(srv)}, log {srv.log_path}"
+                    for rid, srv in servers.items()]
+        raise AssertionError(f"{exc}: {len(lines)} sessions behind\n" +
+                             "\n".join(lines[:20] + replicas)) from None
 
 
 def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = None,
@@ -449,7 +489,7 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
             streamer.join()
         T2 = T1 + len(rounds)
         assert T2 < T_MAX, "the restart took longer than the data"
-        wait_for(lambda: all(plant.ks(s)[-1] == T2 - 1 for s in sessions), 60, "phase two")
+        wait_answered(plant, sessions, T2 - 1, servers, ids, 60, "phase two")
         time.sleep(1.0)  # a duplicate would come within this
         for sid in sessions:
             assert plant.ks(sid)[n_before[sid]:] == list(range(T1, T2)), sid
