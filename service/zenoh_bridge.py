@@ -13,9 +13,11 @@ Replicas (SPEC 9, ``EVAP_REPLICA_ID``): with a :class:`~service.placement.Placem
 Zenoh thread reads the session id off the key and, before decoding anything, keeps a sample
 of a session this replica does not own in the bounded ring of foreign samples
 (``evap_zenoh_foreign_total``) with the router's stamp; so does the loop for a session being
-handed over (:attr:`ZenohBridge.held`). A replica taking a session over replays from the ring
-the samples stamped after the snapshot it loaded (:meth:`ZenohBridge.replay`). Estimates then
-carry ``replica`` and ``epoch``.
+taken over (:attr:`ZenohBridge.held`). A sample the Zenoh thread accepted while its session
+was ours is applied while the session is open here and not released, even if the view has
+changed since (the release drains the inbox first: :meth:`ZenohBridge.drain_inbox`). A
+replica taking a session over replays from the ring the samples stamped after the snapshot it
+loaded (:meth:`ZenohBridge.replay`). Estimates then carry ``replica`` and ``epoch``.
 
 The subscriber callback runs on a Zenoh thread: it copies the key and payload into a bounded
 inbox and, once per burst, wakes the event loop with ``loop.call_soon_threadsafe``; it never
@@ -259,15 +261,28 @@ class ZenohBridge:
             self._drain_due = True
             self._loop.call_soon(self._drain)
 
+    def drain_inbox(self) -> None:
+        """Event loop: handle every message the inbox holds now (a release calls it, so that
+        the samples that arrived while the session was ours are applied before its last
+        snapshot)."""
+        while self._inbox:
+            self._drain()
+
     def _handle(self, key: str, payload: bytes, stamp: Stamp | None = None) -> None:
         sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk
         p = self.placement
         if p is not None:
-            if not p.is_local(sid):  # the view changed while it waited in the inbox
-                self.keep_foreign(sid, stamp, payload)
-                return
-            if sid in self.held or (self.admit is not None and self._store.find(sid) is None
-                                    and not self.admit(sid)):
+            if not p.is_local(sid):
+                # The view changed while it waited in the inbox: it arrived while the session
+                # was ours, and the new owner may not have it (it may have come before the
+                # joiner's subscriber existed: service.cluster.membership), so it is applied
+                # here while the session is open and not yet released; after that it is kept.
+                s = self._store.find(sid)
+                if s is None or s.closed or s.released:
+                    self.keep_foreign(sid, stamp, payload)
+                    return
+            elif sid in self.held or (self.admit is not None and self._store.find(sid) is None
+                                      and not self.admit(sid)):
                 self.keep_foreign(sid, stamp, payload, foreign=False)  # being taken over
                 return
         self._apply(sid, payload, stamp)

@@ -11,7 +11,21 @@ owner is the rendezvous winner among the live replicas (:mod:`.ownership`).
 Start (:meth:`Membership.start`), in this order, so that no change is missed and none is
 applied twice: the subscriber; a liveliness get of ``evap/@replicas/*`` (the replicas live
 now; a reply for our own id means another process has it: refused, nothing declared);
-then our token. ``start`` returns with every replica that answered the get in the view.
+the queryable ``evap/@replicas/<id>/sync``; then our token. ``start`` returns with every
+replica that answered the get in the view.
+
+**A replica that joins later counts once it answered a sync query** (a get of its
+``evap/@replicas/<id>/sync``), not when its token is seen. Why: the router sends
+declarations (the token) at Zenoh's control priority, ahead of the data it has already
+queued for us, so the token can overtake samples routed to us *before* the joiner's
+subscriber existed; counted at once, the joiner would own their sessions here before they
+arrived, and those samples would be in no replica's hands (this replica rings them, the
+joiner never got them: found losing 44 samples of each of 17 sessions when a loaded replica
+was 1.4 s behind). The sync reply travels at the data priority behind every sample the router
+queued for us before it; the joiner's subscriber was declared before its queryable, so every
+sample routed after the reply's query reaches the joiner too. A joiner that does not answer
+within ``SYNC_TIMEOUT_S`` is counted anyway (logged). :meth:`Membership.resync` (after the
+router link came back) counts the live replicas at once: an isolated replica owns nothing.
 
 Threads: the subscriber callback runs on a Zenoh thread. It only reads the key and kind
 and hands them to the asyncio loop with ``loop.call_soon_threadsafe``; it never blocks and
@@ -42,6 +56,7 @@ log = logging.getLogger("evap.cluster")
 REPLICAS_PREFIX = "evap/@replicas/"
 REPLICAS_KEY = REPLICAS_PREFIX + "*"
 MAX_REPLICAS = 256  # tokens beyond this are ignored (and logged): the view stays bounded
+SYNC_TIMEOUT_S = 10.0  # a joiner that answers no sync query within this is counted anyway
 
 
 class ClusterError(Exception):
@@ -68,6 +83,11 @@ class View:
 
 def token_key(replica_id: str) -> str:
     return REPLICAS_PREFIX + replica_id
+
+
+def sync_key(replica_id: str) -> str:
+    """The queryable a replica answers so that the others count it in (module docstring)."""
+    return f"{REPLICAS_PREFIX}{replica_id}/sync"
 
 
 def client_config(connect: list[str], base: zenoh.Config | None = None) -> zenoh.Config:
@@ -119,6 +139,9 @@ class Membership:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sub = None
         self._token = None
+        self._queryable = None
+        self._syncing: dict[str, int] = {}  # joiner id -> its sync query in flight
+        self._sync_n = 0
 
     # --- Placement ----------------------------------------------------------------------
     @property
@@ -156,8 +179,14 @@ class Membership:
                     f"replica id {self._replica_id!r} is already live (another process holds "
                     f"the token {token_key(self._replica_id)}): give each replica its own "
                     "EVAP_REPLICA_ID, or stop the other one first")
+            # Before the token: whoever sees the token can sync with us (module docstring).
+            self._queryable = self.session.declare_queryable(sync_key(self._replica_id),
+                                                             self._on_sync_query)
             self._token = self.session.liveliness().declare_token(token_key(self._replica_id))
         except BaseException:
+            if self._queryable is not None:
+                self._queryable.undeclare()
+                self._queryable = None
             await asyncio.to_thread(self._sub.undeclare)
             self._sub = None
             raise
@@ -174,9 +203,13 @@ class Membership:
     async def close(self) -> None:
         """Withdraw our token first (the others see us gone at once), then stop watching."""
         self._started = False
+        self._syncing.clear()
         if self._token is not None:
             await asyncio.to_thread(self._token.undeclare)
             self._token = None
+        if self._queryable is not None:
+            await asyncio.to_thread(self._queryable.undeclare)
+            self._queryable = None
         if self._sub is not None:
             await asyncio.to_thread(self._sub.undeclare)
             self._sub = None
@@ -187,7 +220,7 @@ class Membership:
         join the view, so that the view is whole before this replica owns by it again."""
         alive = await asyncio.to_thread(self._live_now)
         for rid in alive:
-            self._apply(rid, True)
+            self._apply(rid, True, sync=False)
         return self.view
 
     def _live_now(self) -> set[str]:
@@ -210,8 +243,54 @@ class Membership:
         with contextlib.suppress(RuntimeError):
             self._loop.call_soon_threadsafe(self._apply, rid, alive)
 
+    def _on_sync_query(self, query: zenoh.Query) -> None:
+        """Zenoh thread: another replica saw our token; answer from the loop."""
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._answer_sync, query)
+
+    def _answer_sync(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, b"")
+        except Exception:  # the querier gave up: it counts us in after its timeout
+            log.debug("sync reply failed", exc_info=True)
+
     # --- event loop ---------------------------------------------------------------------
-    def _apply(self, rid: str, alive: bool) -> None:
+    def _sync(self, rid: str) -> None:
+        """Count the joiner ``rid`` in once it answers its sync query (module docstring).
+        The reply and the query's end arrive as Zenoh callbacks, handed to the loop; the
+        reply's callback runs after those of every sample that arrived before it."""
+        self._sync_n += 1
+        n = self._syncing[rid] = self._sync_n
+
+        def on_reply(reply) -> None:  # a Zenoh thread
+            if reply.ok is not None:
+                with contextlib.suppress(RuntimeError):
+                    self._loop.call_soon_threadsafe(self._synced, rid, n, True)
+
+        def on_end() -> None:  # a Zenoh thread
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(self._synced, rid, n, False)
+
+        try:
+            self.session.get(sync_key(rid), zenoh.handlers.Callback(on_reply, on_end),
+                             timeout=SYNC_TIMEOUT_S)
+        except Exception:
+            log.exception("sync query to replica %s failed; counting it in", rid)
+            self._synced(rid, n, False)
+
+    def _synced(self, rid: str, n: int, answered: bool) -> None:
+        if self._syncing.get(rid) != n:  # answered already, gone since, or superseded
+            return
+        del self._syncing[rid]
+        if not answered:
+            log.warning("replica %s answered no sync query within %g s; counting it in anyway "
+                        "(samples routed just before it joined may be missed)", rid,
+                        SYNC_TIMEOUT_S)
+        if self._started:
+            self._seen[rid] = True
+            self._update()
+
+    def _apply(self, rid: str, alive: bool, sync: bool = True) -> None:
         if not REPLICA_ID.fullmatch(rid):
             log.warning("ignoring liveliness token %s%s: not a replica id", REPLICAS_PREFIX, rid)
             return
@@ -223,6 +302,11 @@ class Membership:
         if alive and rid not in self._seen and len(self._seen) >= MAX_REPLICAS:
             log.error("ignoring replica %s: %d replicas already live", rid, MAX_REPLICAS)
             return
+        if self._started and alive and sync and not self._seen.get(rid):
+            if rid not in self._syncing:  # a joiner: counted once it answers (_synced)
+                self._sync(rid)
+            return
+        self._syncing.pop(rid, None)  # gone, or counted in without a sync (resync)
         self._seen[rid] = alive
         if self._started:
             if not alive:

@@ -10,8 +10,10 @@ change of the view (and every ``RECONCILE_S``), moves sessions to where the view
   counts (``evap_cluster_two_owners_total``) a session seen with two owners.
 - **Release** (a session this replica holds that the view gives to another): its samples
   go to the ring of foreign samples from the moment the view changed (the bridge checks the
-  placement), what is queued is applied, one snapshot is written (with the router's stamp of
-  the last applied sample, ``released``), then the session is closed here, the store
+  placement), what the inbox and the queue hold is applied (it arrived while the session was
+  ours; a joiner counts in the view only once every sample routed here before its subscriber
+  existed has arrived: :mod:`.membership`), one snapshot is written (with the router's stamp
+  of the last applied sample, ``released``), then the session is closed here, the store
   forgets its generation, and the owner token goes.
 - **Take** (a session the view gives to this replica that it does not hold: named by a
   sample, by the store's index or by another replica's owner token): its samples are held in
@@ -341,6 +343,10 @@ class Replica:
     async def _release(self, moving: list[Session]) -> None:
         if not moving:
             return
+        # What the Zenoh thread accepted while these were ours is applied first (it may have
+        # come before the new owner's subscriber existed); from the view change on, their
+        # samples go to the ring.
+        self.bridge.drain_inbox()
         deadline = time.monotonic() + RELEASE_IDLE_S
         while any(not s.queue.idle for s in moving) and time.monotonic() < deadline:
             await asyncio.sleep(0.005)
