@@ -19,6 +19,7 @@ streaming 96 seeded EKF sessions.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -26,6 +27,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import httpx
 import numpy as np
@@ -176,7 +178,7 @@ def wait_answered(plant: Plant, sids: list[str], last_k: int, servers: dict, ids
                   timeout: float, what: str) -> None:
     """Wait until every session's last estimate is ``last_k``; on a timeout, say which are
     behind: their last k, the owner the view ``ids`` gives them, the replica (and its epoch)
-    that answered them last; and each replica's cluster status and log."""
+    that answered them last, the errors they got; and each replica's cluster status and log."""
     try:
         wait_for(lambda: all(plant.ks(s)[-1:] == [last_k] for s in sids), timeout, what)
     except TimeoutError as exc:
@@ -185,12 +187,13 @@ def wait_answered(plant: Plant, sids: list[str], last_k: int, servers: dict, ids
             with plant.lock:
                 m = plant.x_hat[sid][-1][1] if plant.x_hat[sid] else {}
                 ks = {x["k"] for _, x in plant.x_hat[sid]}
+                errors = [(e["error"], e.get("k")) for e in plant.errors[sid]]
             if m.get("k") != last_k:
                 gaps = sorted(set(range(min(ks, default=0), last_k + 1)) - ks)
                 lines.append(f"{sid}: last k {m.get('k')} (want {last_k}; missing "
                              f"{gaps[:5]}{'...' if len(gaps) > 5 else ''}), owner "
                              f"{owner(sid, ids)}, last answered by {m.get('replica')} "
-                             f"(epoch {m.get('epoch')})")
+                             f"(epoch {m.get('epoch')}), errors {errors[-3:]}")
         replicas = [f"{rid}: {cluster_status(srv)}, log {srv.log_path}"
                     for rid, srv in servers.items()]
         raise AssertionError(f"{exc}: {len(lines)} sessions behind\n" +
@@ -278,6 +281,47 @@ def test_a_duplicate_replica_id_is_refused(cluster):
         assert cluster_status(first)["members"] == ["dup"]  # the first one is untouched
     finally:
         first.stop()
+
+
+def test_two_replicas_started_at_once_with_one_id_exactly_one_starts(cluster):
+    """Both would pass the liveliness check (neither token exists yet): the id's claim in
+    Redis (``SET NX``, refreshed) lets exactly one start; the other refuses, saying what to
+    do; the one that started releases the claim when it stops."""
+    env = {**os.environ, "EVAP_MODEL": "/nonexistent/meta_filter.pt",
+           "EVAP_DEFAULT_BACKEND": "ekf", **cluster.replica_env("twin", 10)}
+    procs, logs, urls = [], [], []
+    for _ in range(2):  # started together, each on its own port
+        port = free_port()
+        logs.append(cluster.tmp / f"twin-{port}.log")
+        urls.append(f"http://127.0.0.1:{port}")
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
+             "--port", str(port), "--log-level", "warning"], cwd=ROOT, env=env,
+            stdout=logs[-1].open("wb"), stderr=subprocess.STDOUT))
+    store = RedisStore(cluster.state_url(10))
+    try:
+        wait_for(lambda: any(p.poll() is not None for p in procs), 90, "one of them to refuse")
+        lost = next(i for i, p in enumerate(procs) if p.poll() is not None)
+        won = 1 - lost
+        text = logs[lost].read_text()
+        assert procs[lost].returncode != 0, text
+        assert "replica id 'twin' is already live" in text and "evap:replica:twin" in text, text
+        winner = SimpleNamespace(url=urls[won])
+        c = wait_for(lambda: (c := cluster_status(winner)) and c["ready"] and c, 60,
+                     "the other one to serve")
+        assert c["members"] == ["twin"], c
+        assert procs[won].poll() is None
+        client = store._client
+        assert client.get("evap:replica:twin") is not None
+        procs[won].send_signal(signal.SIGINT)  # graceful: the claim is released
+        assert procs[won].wait(30) == 0, logs[won].read_text()
+        assert client.get("evap:replica:twin") is None
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        store.close()
 
 
 # --- samples at their owner -----------------------------------------------------------------

@@ -2,14 +2,17 @@
 persistence, in a temporary directory): records of each backend come back as the SQLite store
 gives them back; another schema, foreign keys and an unreachable server are refused with their
 message; a stale generation's write is refused while the current owner's lands; a server killed
-mid-run makes write raise and a restarted one is written again; and a real uvicorn with
-``EVAP_STATE=redis://...`` counts the failed snapshots, recovers, and restores its sessions."""
+mid-run makes write raise and a restarted one is written again; a real uvicorn with
+``EVAP_STATE=redis://...`` counts the failed snapshots, recovers, and restores its sessions;
+and a replica id's claim (``SET NX``, refreshed, released by its holder only) lets exactly one
+of two claims made at the same instant in."""
 
 from __future__ import annotations
 
 import shutil
 import signal
 import subprocess
+import threading
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -273,6 +276,72 @@ def test_a_stale_generation_write_is_refused_while_the_current_one_lands(redis_s
     assert got == {b.session_id: 999, c.session_id: c.k}
     ttl = redis_server.client().ttl(f"evap:gen:{a.session_id}")
     assert 0 < ttl <= 7 * 24 * 3600  # the tombstone expires
+
+
+# --- replica ids ---------------------------------------------------------------------------
+def test_a_replica_id_claim_is_held_by_one_token_and_only_it_refreshes_or_releases(
+        redis_server):
+    store, key, client = RedisStore(redis_server.url), "evap:replica:r1", redis_server.client()
+    assert store.claim_replica("r1", "token-a", 30.0)
+    assert not store.claim_replica("r1", "token-b", 30.0)  # SET NX: the first one holds it
+    assert client.get(key) == b"token-a" and 0 < client.pttl(key) <= 30_000
+    assert not store.refresh_replica("r1", "token-b", 60.0)
+    assert store.refresh_replica("r1", "token-a", 60.0) and client.pttl(key) > 30_000
+    assert not store.release_replica("r1", "token-b")  # compared before the delete
+    assert client.get(key) == b"token-a"
+    assert store.release_replica("r1", "token-a") and client.get(key) is None
+    # a holder that stops refreshing (killed): its claim lapses, then another may take it
+    assert store.claim_replica("r1", "token-a", 0.3)
+    wait_for(lambda: client.get(key) is None, 10, "the claim to lapse")
+    assert store.claim_replica("r1", "token-b", 30.0)
+    assert store.refresh_replica("r1", "token-b", 30.0)
+    client.delete(key)  # gone (a Redis restarted empty): the holder's refresh takes it again
+    assert store.refresh_replica("r1", "token-b", 30.0) and client.get(key) == b"token-b"
+    store.close()
+
+
+def test_two_claims_of_one_id_at_the_same_instant_let_exactly_one_in(redis_server):
+    from service.cluster.claim import IdClaim
+    from service.cluster.membership import DuplicateReplicaError
+
+    stores = [RedisStore(redis_server.url) for _ in range(2)]
+    claims = [IdClaim(s, "twin", ttl_s=0.6, every_s=0.2) for s in stores]
+    barrier, outcome = threading.Barrier(2), {}
+
+    def acquire(i: int) -> None:
+        barrier.wait()  # both at once: neither has claimed yet
+        try:
+            claims[i].acquire()
+            claims[i].start()  # the winner refreshes while the other retries
+            outcome[i] = "held"
+        except DuplicateReplicaError as exc:
+            outcome[i] = str(exc)
+
+    threads = [threading.Thread(target=acquire, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert sorted(outcome) == [0, 1] and list(outcome.values()).count("held") == 1, outcome
+    winner = next(i for i, o in outcome.items() if o == "held")
+    refused = outcome[1 - winner]
+    assert "replica id 'twin' is already live" in refused and "evap:replica:twin" in refused
+    client = redis_server.client()
+    # the loser retried for longer than the ttl: the winner's refreshes kept the claim
+    assert client.get("evap:replica:twin") == claims[winner].token.encode()
+    claims[winner].release()
+    assert client.get("evap:replica:twin") is None
+    # a holder that died without releasing (no refresh): a newcomer gets in once it lapses
+    dead = IdClaim(stores[0], "twin", ttl_s=0.6, every_s=0.2)
+    dead.acquire()
+    newcomer = IdClaim(stores[1], "twin", ttl_s=0.6, every_s=0.2)
+    newcomer.acquire()
+    assert client.get("evap:replica:twin") == newcomer.token.encode()
+    dead.release()  # its token is not the one stored: nothing deleted
+    assert client.get("evap:replica:twin") == newcomer.token.encode()
+    newcomer.release()
+    for s in stores:
+        s.close()
 
 
 # --- a Redis that goes away ------------------------------------------------------------

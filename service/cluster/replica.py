@@ -29,8 +29,12 @@ change of the view (and every ``RECONCILE_S``), moves sessions to where the view
 - **Fenced**: a write the store refused (``on_fenced``) means another replica took those
   sessions over; they are closed here (``evap_cluster_fenced_total``).
 
+- **The id**: claimed in Redis (:mod:`.claim`) before anything is declared in Zenoh, so of
+  two processes started at once with one id exactly one starts; released after the token.
+
 The core never imports this module; the app wires it when ``EVAP_REPLICA_ID`` is set.
-May import Zenoh, the core's session store and bridge, the Redis store, and :mod:`.membership`.
+May import Zenoh, the core's session store and bridge, the Redis store, :mod:`.membership`
+and :mod:`.claim`.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from service.cluster.claim import IdClaim
 from service.cluster.membership import Membership, View
 from service.cluster.ownership import REPLICA_ID
 
@@ -111,14 +116,23 @@ class Replica:
         self.isolated = False  # the link to the router is down: this replica owns nothing
         self._transports = None
         self._rejoining: asyncio.Task | None = None
+        self.claim = IdClaim(state, self.replica_id)  # the id's claim in Redis (.claim)
 
     # --- life cycle ---------------------------------------------------------------------
     async def start(self) -> View:
-        """Watch owner tokens, join (:class:`ClusterError` if refused), then reconcile."""
+        """Claim the id in Redis, watch owner tokens, join (:class:`ClusterError` if
+        refused, nothing left claimed or declared), then reconcile."""
         self._loop = asyncio.get_running_loop()
+        # Before anything is declared: of two processes started at once with one id, the one
+        # that loses the claim stops here (the liveliness check cannot tell them apart).
+        await asyncio.to_thread(self.claim.acquire)
         self.state.on_fenced = self._on_fenced_thread
-        self._owner_sub = self.z.liveliness().declare_subscriber(
-            OWNERS_KEY, self._on_owner_token, history=True)
+        try:
+            self._owner_sub = self.z.liveliness().declare_subscriber(
+                OWNERS_KEY, self._on_owner_token, history=True)
+        except BaseException:
+            await asyncio.to_thread(self.claim.release)
+            raise
         try:
             # The owner tokens live now, before any take-over is decided: the subscriber's
             # history arrives when it arrives, a get answers once every router has.
@@ -127,7 +141,9 @@ class Replica:
             view = await self.membership.start()
         except BaseException:
             await asyncio.to_thread(self._owner_sub.undeclare)
+            await asyncio.to_thread(self.claim.release)
             raise
+        self.claim.start()
         self._transports = self.z.info.declare_transport_events_listener(self._on_transport)
         self.bridge.placement = self.sessions.placement = self
         self._task = self._loop.create_task(self._reconcile_forever())
@@ -161,6 +177,7 @@ class Replica:
         if self._owner_sub is not None:
             await asyncio.to_thread(self._owner_sub.undeclare)
             self._owner_sub = None
+        await asyncio.to_thread(self.claim.release)  # after the token: the id is free now
 
     async def hold_if_known(self, sid: str) -> bool:
         """A session of ours not open here: if another replica holds its owner token or the

@@ -9,7 +9,9 @@
   ``snapshot_at``, ``model_digest`` (absent when None), ``header`` and ``data``: the record
   as :func:`service.state.record.encode` writes it (JSON, and the arrays' raw bytes as they
   are: Redis values are binary; never a pickle);
-- ``evap:gen:<sid>``: the session's generation, its fencing token. Absent reads as 0.
+- ``evap:gen:<sid>``: the session's generation, its fencing token. Absent reads as 0;
+- ``evap:replica:<id>``: a live replica's claim of its id (a random token, with an expiry the
+  replica refreshes: :mod:`service.cluster.claim`).
 
 **Fencing.** A replica that takes a session over calls :meth:`RedisStore.claim` (or
 :meth:`take`: claim, then load): the stored generation goes up by one and this store holds
@@ -135,7 +137,34 @@ end
 return out
 """
 
+# A replica id's claim: KEYS[1] the claim's key; ARGV[1] the holder's token, ARGV[2] the expiry
+# in ms. Refresh: extend it if the token is ours (1), take it if it is free (1), else 0.
+_REFRESH_CLAIM = """
+local held = redis.call('GET', KEYS[1])
+if held == ARGV[1] then
+  redis.call('PEXPIRE', KEYS[1], ARGV[2])
+  return 1
+end
+if not held then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
+  return 1
+end
+return 0
+"""
+# Release: delete it only if the token is still ours (compared in the script, atomically).
+_RELEASE_CLAIM = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then
+  return redis.call('DEL', KEYS[1])
+end
+return 0
+"""
+
 _FIELDS = ("tenant", "backend", "k", "snapshot_at", "model_digest", "header", "data")
+
+
+def replica_key(replica_id: str) -> str:
+    """The key of a replica id's claim (:meth:`RedisStore.claim_replica`)."""
+    return f"{PREFIX}replica:{replica_id}"
 
 
 class RedisStore:
@@ -155,6 +184,8 @@ class RedisStore:
                                             socket_timeout=timeout_s)
         self._write_script = self._client.register_script(_WRITE)
         self._claim_script = self._client.register_script(_CLAIM)
+        self._refresh_claim = self._client.register_script(_REFRESH_CLAIM)
+        self._release_claim = self._client.register_script(_RELEASE_CLAIM)
         self._gens: dict[str, int] = {}  # sid -> the generation this store holds
         self._lock = threading.Lock()
         self.fenced_total = 0
@@ -256,6 +287,24 @@ class RedisStore:
         ids = list(session_ids)
         self.claim(ids)
         return self.load(ids)
+
+    # --- replica ids ---------------------------------------------------------------------
+    def claim_replica(self, replica_id: str, token: str, ttl_s: float) -> bool:
+        """``SET evap:replica:<id> <token> NX`` with an expiry of ``ttl_s``: whether this
+        process now holds the id (two processes that start at once with one id: one wins)."""
+        return bool(self._client.set(replica_key(replica_id), token, nx=True,
+                                     px=max(1, int(ttl_s * 1000))))
+
+    def refresh_replica(self, replica_id: str, token: str, ttl_s: float) -> bool:
+        """Extend the claim if ``token`` holds it, or take it again if it lapsed; False if
+        another token holds it."""
+        return bool(self._refresh_claim(keys=[replica_key(replica_id)],
+                                        args=[token, max(1, int(ttl_s * 1000))]))
+
+    def release_replica(self, replica_id: str, token: str) -> bool:
+        """Delete the claim if ``token`` still holds it (compared before the delete, in one
+        script); whether it was deleted."""
+        return bool(self._release_claim(keys=[replica_key(replica_id)], args=[token]))
 
     def stored_ids(self) -> set[str]:
         """The ids of the sessions the store holds a record of."""
