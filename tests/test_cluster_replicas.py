@@ -201,8 +201,8 @@ def wait_answered(plant: Plant, sids: list[str], last_k: int, servers: dict, ids
 
 
 def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = None,
-           until=None, rounds: list[int] | None = None):
-    """One sample of every session per round, RATE_HZ rounds a second; ``at[k]()`` runs
+           until=None, rounds: list[int] | None = None, rate_hz: float = RATE_HZ):
+    """One sample of every session per round, ``rate_hz`` rounds a second; ``at[k]()`` runs
     before round ``k``; stops early once ``until()``; appends each round's k to ``rounds``."""
     t0 = time.monotonic()
     for n, k in enumerate(ks):
@@ -215,7 +215,7 @@ def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = N
                                             "y": data["y"][i, k].tolist()}))
         if rounds is not None:
             rounds.append(k)
-        time.sleep(max(0.0, t0 + (n + 1) / RATE_HZ - time.monotonic()))
+        time.sleep(max(0.0, t0 + (n + 1) / rate_hz - time.monotonic()))
 
 
 @pytest.fixture
@@ -548,6 +548,50 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
             assert msgs[-1]["replica"] == "r2"
         wait_for(lambda: {s: o for s, o in plant.owners().items() if s in sessions} ==
                  {s: {owner(s, ids)} for s in sessions}, 10, "one owner each, r2 back")
+    finally:
+        plant.close()
+        stop_all(servers)
+
+
+@pytest.mark.skipif(not os.environ.get("EVAP_CLUSTER_STRESS"),
+                    reason="a stress test, on demand: EVAP_CLUSTER_STRESS=1")
+def test_joins_and_leaves_while_streaming_fast_lose_no_sample(cluster, sessions):
+    """r2 joins r1 and r3 and leaves again (SIGINT), five times each, while 96 sessions stream
+    at 40 rounds a second (twice the rate above: the replicas fall behind, as on a loaded
+    machine): after each change, every sample answered exactly once, in order. Before the
+    join's sync (service.cluster.membership) it lost samples at a join in 3 of 5 runs on the
+    2-core development machine with a busy loop beside it."""
+    servers = {rid: cluster.replica(rid, 11) for rid in ("r1", "r3")}
+    wait_for(lambda: settled(servers.values(), {"r1", "r3"}), 60, "two replicas to agree")
+    data = experiments(N_SESSIONS, 20000, seed=219)
+    plant = Plant(cluster.endpoint, sessions)
+    k0 = 0
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        for cycle in range(10):
+            done, rounds = threading.Event(), []
+            streamer = threading.Thread(target=stream, args=(plant, sessions, data,
+                                                             range(k0, 20000)),
+                                        kwargs={"until": done.is_set, "rounds": rounds,
+                                                "rate_hz": 40.0})
+            streamer.start()
+            try:
+                if "r2" in servers:
+                    servers.pop("r2").stop()
+                else:
+                    servers["r2"] = cluster.replica("r2", 11)
+                ids = set(servers)
+                wait_for(lambda ids=ids: settled(servers.values(), ids), 60, "the view")
+                n = len(rounds)
+                wait_for(lambda n=n, rounds=rounds: len(rounds) >= n + 20, 60, "20 rounds more")
+            finally:
+                done.set()
+                streamer.join()
+            k0 += len(rounds)
+            wait_answered(plant, sessions, k0 - 1, servers, ids, 30, f"change {cycle}")
+            for sid in sessions:
+                assert plant.ks(sid) == list(range(k0)), (cycle, sid)
     finally:
         plant.close()
         stop_all(servers)
