@@ -738,7 +738,7 @@ def test_a_replica_that_loses_the_router_owns_nothing_until_it_is_back(cluster):
         wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
                  "the replicas' subscribers")
         stream(plant, sids, data, range(10, 20))
-        wait_for(lambda: all(plant.ks(s)[-1:] == [19] for s in sids), 30, "the estimates")
+        wait_answered(plant, sids, 19, servers, set(servers), 30, "the estimates")
         for sid in sids:
             assert plant.ks(sid) == list(range(10, 20)), sid  # continued, not restarted
         ref_x, _ = reference_estimates("ekf", None, data["u"][0], data["y"][0])

@@ -159,6 +159,10 @@ class Membership:
     def is_local(self, session_id: str) -> bool:
         return self.owner(session_id) == self._replica_id
 
+    def owner_after_joins(self, session_id: str) -> str:
+        """The owner once the replicas being synced (seen, not yet counted) join too."""
+        return owner(session_id, self.view.members | self._syncing.keys()) or self._replica_id
+
     # --- life cycle ---------------------------------------------------------------------
     async def start(self) -> View:
         """Join: subscribe, check that our id is free, declare our token (module docstring).

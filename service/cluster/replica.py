@@ -248,6 +248,13 @@ class Replica:
                     self.replica_id, sorted(view.members))
         self._wake.set()
 
+    def _ours_after_joins(self, sid: str) -> bool:
+        """Ours also once the replicas being synced join (:mod:`.membership`): a session such
+        a joiner will own is not taken here meanwhile; it would be released again at once,
+        and two replicas back from losing the router would each take everything (seen: each
+        claimed all 16 sessions, and a stale claim's owner was fenced mid-stream)."""
+        return self.membership.owner_after_joins(sid) == self.replica_id
+
     # --- callbacks ----------------------------------------------------------------------
     def _on_change(self, view: View, joined: frozenset[str], left: frozenset[str]) -> None:
         self._known_at = 0.0  # read the store's index again before deciding
@@ -341,7 +348,7 @@ class Replica:
         open_ids = {s.id for s in self.sessions.values() if not s.closed}
         # Sessions this replica should own but does not hold: take them.
         for sid in (self._known | set(self._owners)) - open_ids:
-            if self.is_local(sid):
+            if self.is_local(sid) and self._ours_after_joins(sid):
                 self._admit(sid)
         # Held sessions no longer ours (the view moved on): their samples stay in the ring.
         for sid in [x for x in self._holding if not self.is_local(x)]:
@@ -392,7 +399,9 @@ class Replica:
         ready, waiting = [], 0
         for sid, since in self._holding.items():
             others = self._owners.get(sid, set()) - {self.replica_id}
-            if not others or now - since > self.settings.handoff_wait_s:
+            if not self._ours_after_joins(sid):  # a joiner's once synced: wait for the view
+                waiting += 1
+            elif not others or now - since > self.settings.handoff_wait_s:
                 ready.append(sid)
             else:
                 waiting += 1
