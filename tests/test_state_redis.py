@@ -278,6 +278,21 @@ def test_a_stale_generation_write_is_refused_while_the_current_one_lands(redis_s
     assert 0 < ttl <= 7 * 24 * 3600  # the tombstone expires
 
 
+def test_a_store_learns_that_another_claimed_its_sessions_without_writing(redis_server,
+                                                                          records):
+    a, b = records[0], records[1]
+    first, second = RedisStore(redis_server.url), RedisStore(redis_server.url)
+    first.open(load=False)
+    second.open(load=False)
+    first.claim([a.session_id, b.session_id])
+    second.claim([a.session_id])  # later: the newer generation
+    assert first.superseded([a.session_id, b.session_id, "never-held"]) == [a.session_id]
+    assert first.generation(a.session_id) == 0  # forgotten, as after a refused write
+    assert second.superseded([a.session_id]) == [] and first.superseded([b.session_id]) == []
+    first.write([a], [])  # its stale copy is refused, as the check said
+    assert first.last_fenced == [a.session_id]
+
+
 # --- replica ids ---------------------------------------------------------------------------
 def test_a_replica_id_claim_is_held_by_one_token_and_only_it_refreshes_or_releases(
         redis_server):

@@ -27,7 +27,9 @@ change of the view (and every ``RECONCILE_S``), moves sessions to where the view
   session marked released, then :meth:`Replica.close` withdraws the owner tokens and the
   replica's token: the others take its sessions by the same steps.
 - **Fenced**: a write the store refused (``on_fenced``) means another replica took those
-  sessions over; they are closed here (``evap_cluster_fenced_total``).
+  sessions over; they are closed here (``evap_cluster_fenced_total``). So are the sessions
+  held here whose owner token another replica declared and whose stored generation is newer
+  than ours (``RedisStore.superseded``, asked at once, not at the next write).
 
 - **The id**: claimed in Redis (:mod:`.claim`) before anything is declared in Zenoh, so of
   two processes started at once with one id exactly one starts; released after the token.
@@ -117,6 +119,7 @@ class Replica:
         self._transports = None
         self._rejoining: asyncio.Task | None = None
         self.claim = IdClaim(state, self.replica_id)  # the id's claim in Redis (.claim)
+        self._suspect: set[str] = set()  # held here, another owner seen: superseded?
 
     # --- life cycle ---------------------------------------------------------------------
     async def start(self) -> View:
@@ -292,6 +295,8 @@ class Replica:
         owners = self._owners.setdefault(sid, set())
         if alive:
             owners.add(rid)
+            if rid != self.replica_id and sid in self._tokens:
+                self._suspect.add(sid)  # the reconcile asks the store whose claim is newer
             if len(owners) > 1 and sid not in self.two_owners:
                 self.two_owners.add(sid)
                 self.metrics.cluster_two_owners.inc()
@@ -342,6 +347,14 @@ class Replica:
             self.ready = True
 
     async def _reconcile(self) -> None:
+        if self._suspect:
+            # Another replica owns a session held here: if it claimed it after us, our copy
+            # is stale; close it now rather than at our next write (which comes only with a
+            # sample: meanwhile this copy would apply samples that the store never keeps).
+            suspect, self._suspect = sorted(self._suspect), set()
+            stale = await asyncio.to_thread(self.state.superseded, suspect)
+            if stale:
+                self._fenced(stale)
         if time.monotonic() - self._known_at > KNOWN_REFRESH_S:
             self._known = await asyncio.to_thread(self.state.stored_ids)
             self._known_at = time.monotonic()

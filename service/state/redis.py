@@ -314,6 +314,22 @@ class RedisStore:
         """Whether the store holds a record of this session."""
         return bool(self._client.sismember(INDEX, session_id))
 
+    def superseded(self, session_ids: Iterable[str]) -> list[str]:
+        """Those of these sessions whose stored generation is newer than the one this store
+        holds (another replica claimed them since); their generations are forgotten, as after
+        a refused write. A replica asks when it sees another owner of a session it holds,
+        rather than learn it at its next write (which may come only with the next sample)."""
+        ids = [s for s in session_ids]
+        if not ids:
+            return []
+        stored = self._client.mget([_gen(s) for s in ids])
+        with self._lock:
+            out = [s for s, g in zip(ids, stored, strict=True)
+                   if s in self._gens and int(g or 0) > self._gens[s]]
+            for s in out:
+                self._gens.pop(s, None)
+        return out
+
     def generation(self, session_id: str) -> int:
         """The generation this store holds for a session (0: never claimed)."""
         with self._lock:
