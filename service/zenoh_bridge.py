@@ -322,6 +322,14 @@ class ZenohBridge:
                 n += 1
         return n
 
+    def count_kept(self, after: dict[str, Stamp | None]) -> int:
+        """How many kept samples of these sessions are stamped after ``after[sid]`` (what a
+        release leaves to the new owner's ring: its log says so, to compare with the take's)."""
+        with self._foreign_lock:
+            return sum(1 for sid, st, _ in self._foreign
+                       if sid in after and st is not None and (after[sid] is None
+                                                               or st > after[sid]))
+
     def oldest_foreign(self) -> Stamp | None:
         """The stamp of the oldest sample the ring still holds (what it covers from)."""
         with self._foreign_lock:

@@ -398,6 +398,9 @@ class Replica:
                       "written: %s); retrying", self.replica_id, len(moving),
                       self.snapshotter.last_error)
             return
+        # Diagnostics: the samples kept here after each one's last applied; the new owner's
+        # "kept samples applied" should match (a handoff that loses samples shows here).
+        kept = self.bridge.count_kept({s.id: s.stamp for s in moving})
         for s in moving:
             if not s.closed:
                 self.sessions.hand_over(s, self.membership.owner(s.id))
@@ -405,7 +408,8 @@ class Replica:
         for sid in ids:
             self._undeclare(sid)
         self.metrics.cluster_handoffs.labels(direction="out").inc(len(ids))
-        log.info("replica %s handed over %d sessions", self.replica_id, len(ids))
+        log.info("replica %s handed over %d sessions (%d of their samples kept here after the "
+                 "last one applied)", self.replica_id, len(ids), kept)
 
     async def _take(self) -> None:
         now = time.monotonic()
@@ -459,9 +463,11 @@ class Replica:
                 self._declare(sid)
         self.metrics.cluster_handoffs.labels(direction="in").inc(len(ready))
         self.metrics.cluster_replayed.inc(replayed)
+        oldest = self.bridge.oldest_foreign()
         log.info("replica %s took %d sessions (%d restored, %d after a crash; %d kept samples "
-                 "applied; %d still waiting for their owner)", self.replica_id, len(ready),
-                 len(released), len(crashed), replayed, waiting)
+                 "applied; %d still waiting for their owner; ring from stamp %s)",
+                 self.replica_id, len(ready), len(released), len(crashed), replayed, waiting,
+                 None if oldest is None else oldest[0])
 
 
 async def start_replica(settings: Settings, sessions: SessionStore, bridge: ZenohBridge,
