@@ -19,6 +19,7 @@ streaming 96 seeded EKF sessions.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -26,6 +27,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import httpx
 import numpy as np
@@ -70,7 +72,22 @@ class Cluster:
                 "EVAP_SNAPSHOT_S": "0.5", "EVAP_ZENOH_LISTEN": "", **more}
 
     def replica(self, rid: str, db: int, **more: str):
-        return start_server(self.tmp, **self.replica_env(rid, db, **more))
+        return start_server(self.tmp, uvicorn_args=["--log-config", str(self.log_config())],
+                            **self.replica_env(rid, db, **more))
+
+    def log_config(self) -> Path:
+        """The replicas' logging: the handoffs (``evap.cluster`` at INFO, with times to the
+        millisecond) in each replica's log, which a failure message names."""
+        path = self.tmp / "replica-logging.json"
+        if not path.exists():
+            path.write_text(json.dumps({
+                "version": 1, "disable_existing_loggers": False,
+                "formatters": {"t": {"format": "%(asctime)s %(name)s %(levelname)s %(message)s"}},
+                "handlers": {"err": {"class": "logging.StreamHandler", "formatter": "t",
+                                     "stream": "ext://sys.stderr"}},
+                "root": {"level": "WARNING", "handlers": ["err"]},
+                "loggers": {"evap.cluster": {"level": "INFO"}}}))
+        return path
 
     def restart_router(self) -> None:
         self.router = start_router(self.tmp, self.endpoint)
@@ -157,9 +174,35 @@ class Plant:
             self.session.close()
 
 
+def wait_answered(plant: Plant, sids: list[str], last_k: int, servers: dict, ids: set[str],
+                  timeout: float, what: str) -> None:
+    """Wait until every session's last estimate is ``last_k``; on a timeout, say which are
+    behind: their last k, the owner the view ``ids`` gives them, the replica (and its epoch)
+    that answered them last, the errors they got; and each replica's cluster status and log."""
+    try:
+        wait_for(lambda: all(plant.ks(s)[-1:] == [last_k] for s in sids), timeout, what)
+    except TimeoutError as exc:
+        lines = []
+        for sid in sids:
+            with plant.lock:
+                m = plant.x_hat[sid][-1][1] if plant.x_hat[sid] else {}
+                ks = {x["k"] for _, x in plant.x_hat[sid]}
+                errors = [(e["error"], e.get("k")) for e in plant.errors[sid]]
+            if m.get("k") != last_k:
+                gaps = sorted(set(range(min(ks, default=0), last_k + 1)) - ks)
+                lines.append(f"{sid}: last k {m.get('k')} (want {last_k}; missing "
+                             f"{gaps[:5]}{'...' if len(gaps) > 5 else ''}), owner "
+                             f"{owner(sid, ids)}, last answered by {m.get('replica')} "
+                             f"(epoch {m.get('epoch')}), errors {errors[-3:]}")
+        replicas = [f"{rid}: {cluster_status(srv)}, log {srv.log_path}"
+                    for rid, srv in servers.items()]
+        raise AssertionError(f"{exc}: {len(lines)} sessions behind\n" +
+                             "\n".join(lines[:20] + replicas)) from None
+
+
 def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = None,
-           until=None, rounds: list[int] | None = None):
-    """One sample of every session per round, RATE_HZ rounds a second; ``at[k]()`` runs
+           until=None, rounds: list[int] | None = None, rate_hz: float = RATE_HZ):
+    """One sample of every session per round, ``rate_hz`` rounds a second; ``at[k]()`` runs
     before round ``k``; stops early once ``until()``; appends each round's k to ``rounds``."""
     t0 = time.monotonic()
     for n, k in enumerate(ks):
@@ -172,7 +215,7 @@ def stream(plant: Plant, sids, data, ks: range, at: dict[int, object] | None = N
                                             "y": data["y"][i, k].tolist()}))
         if rounds is not None:
             rounds.append(k)
-        time.sleep(max(0.0, t0 + (n + 1) / RATE_HZ - time.monotonic()))
+        time.sleep(max(0.0, t0 + (n + 1) / rate_hz - time.monotonic()))
 
 
 @pytest.fixture
@@ -238,6 +281,47 @@ def test_a_duplicate_replica_id_is_refused(cluster):
         assert cluster_status(first)["members"] == ["dup"]  # the first one is untouched
     finally:
         first.stop()
+
+
+def test_two_replicas_started_at_once_with_one_id_exactly_one_starts(cluster):
+    """Both would pass the liveliness check (neither token exists yet): the id's claim in
+    Redis (``SET NX``, refreshed) lets exactly one start; the other refuses, saying what to
+    do; the one that started releases the claim when it stops."""
+    env = {**os.environ, "EVAP_MODEL": "/nonexistent/meta_filter.pt",
+           "EVAP_DEFAULT_BACKEND": "ekf", **cluster.replica_env("twin", 10)}
+    procs, logs, urls = [], [], []
+    for _ in range(2):  # started together, each on its own port
+        port = free_port()
+        logs.append(cluster.tmp / f"twin-{port}.log")
+        urls.append(f"http://127.0.0.1:{port}")
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
+             "--port", str(port), "--log-level", "warning"], cwd=ROOT, env=env,
+            stdout=logs[-1].open("wb"), stderr=subprocess.STDOUT))
+    store = RedisStore(cluster.state_url(10))
+    try:
+        wait_for(lambda: any(p.poll() is not None for p in procs), 90, "one of them to refuse")
+        lost = next(i for i, p in enumerate(procs) if p.poll() is not None)
+        won = 1 - lost
+        text = logs[lost].read_text()
+        assert procs[lost].returncode != 0, text
+        assert "replica id 'twin' is already live" in text and "evap:replica:twin" in text, text
+        winner = SimpleNamespace(url=urls[won])
+        c = wait_for(lambda: (c := cluster_status(winner)) and c["ready"] and c, 60,
+                     "the other one to serve")
+        assert c["members"] == ["twin"], c
+        assert procs[won].poll() is None
+        client = store._client
+        assert client.get("evap:replica:twin") is not None
+        procs[won].send_signal(signal.SIGINT)  # graceful: the claim is released
+        assert procs[won].wait(30) == 0, logs[won].read_text()
+        assert client.get("evap:replica:twin") is None
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        store.close()
 
 
 # --- samples at their owner -----------------------------------------------------------------
@@ -449,7 +533,7 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
             streamer.join()
         T2 = T1 + len(rounds)
         assert T2 < T_MAX, "the restart took longer than the data"
-        wait_for(lambda: all(plant.ks(s)[-1] == T2 - 1 for s in sessions), 60, "phase two")
+        wait_answered(plant, sessions, T2 - 1, servers, ids, 60, "phase two")
         time.sleep(1.0)  # a duplicate would come within this
         for sid in sessions:
             assert plant.ks(sid)[n_before[sid]:] == list(range(T1, T2)), sid
@@ -464,6 +548,50 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
             assert msgs[-1]["replica"] == "r2"
         wait_for(lambda: {s: o for s, o in plant.owners().items() if s in sessions} ==
                  {s: {owner(s, ids)} for s in sessions}, 10, "one owner each, r2 back")
+    finally:
+        plant.close()
+        stop_all(servers)
+
+
+@pytest.mark.skipif(not os.environ.get("EVAP_CLUSTER_STRESS"),
+                    reason="a stress test, on demand: EVAP_CLUSTER_STRESS=1")
+def test_joins_and_leaves_while_streaming_fast_lose_no_sample(cluster, sessions):
+    """r2 joins r1 and r3 and leaves again (SIGINT), five times each, while 96 sessions stream
+    at 40 rounds a second (twice the rate above: the replicas fall behind, as on a loaded
+    machine): after each change, every sample answered exactly once, in order. Before the
+    join's sync (service.cluster.membership) it lost samples at a join in 3 of 5 runs on the
+    2-core development machine with a busy loop beside it."""
+    servers = {rid: cluster.replica(rid, 11) for rid in ("r1", "r3")}
+    wait_for(lambda: settled(servers.values(), {"r1", "r3"}), 60, "two replicas to agree")
+    data = experiments(N_SESSIONS, 20000, seed=219)
+    plant = Plant(cluster.endpoint, sessions)
+    k0 = 0
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
+                 "the replicas' subscribers")
+        for cycle in range(10):
+            done, rounds = threading.Event(), []
+            streamer = threading.Thread(target=stream, args=(plant, sessions, data,
+                                                             range(k0, 20000)),
+                                        kwargs={"until": done.is_set, "rounds": rounds,
+                                                "rate_hz": 40.0})
+            streamer.start()
+            try:
+                if "r2" in servers:
+                    servers.pop("r2").stop()
+                else:
+                    servers["r2"] = cluster.replica("r2", 11)
+                ids = set(servers)
+                wait_for(lambda ids=ids: settled(servers.values(), ids), 60, "the view")
+                n = len(rounds)
+                wait_for(lambda n=n, rounds=rounds: len(rounds) >= n + 20, 60, "20 rounds more")
+            finally:
+                done.set()
+                streamer.join()
+            k0 += len(rounds)
+            wait_answered(plant, sessions, k0 - 1, servers, ids, 30, f"change {cycle}")
+            for sid in sessions:
+                assert plant.ks(sid) == list(range(k0)), (cycle, sid)
     finally:
         plant.close()
         stop_all(servers)
@@ -610,7 +738,7 @@ def test_a_replica_that_loses_the_router_owns_nothing_until_it_is_back(cluster):
         wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
                  "the replicas' subscribers")
         stream(plant, sids, data, range(10, 20))
-        wait_for(lambda: all(plant.ks(s)[-1:] == [19] for s in sids), 30, "the estimates")
+        wait_answered(plant, sids, 19, servers, set(servers), 30, "the estimates")
         for sid in sids:
             assert plant.ks(sid) == list(range(10, 20)), sid  # continued, not restarted
         ref_x, _ = reference_estimates("ekf", None, data["u"][0], data["y"][0])

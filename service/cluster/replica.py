@@ -10,8 +10,10 @@ change of the view (and every ``RECONCILE_S``), moves sessions to where the view
   counts (``evap_cluster_two_owners_total``) a session seen with two owners.
 - **Release** (a session this replica holds that the view gives to another): its samples
   go to the ring of foreign samples from the moment the view changed (the bridge checks the
-  placement), what is queued is applied, one snapshot is written (with the router's stamp of
-  the last applied sample, ``released``), then the session is closed here, the store
+  placement), what the inbox and the queue hold is applied (it arrived while the session was
+  ours; a joiner counts in the view only once every sample routed here before its subscriber
+  existed has arrived: :mod:`.membership`), one snapshot is written (with the router's stamp
+  of the last applied sample, ``released``), then the session is closed here, the store
   forgets its generation, and the owner token goes.
 - **Take** (a session the view gives to this replica that it does not hold: named by a
   sample, by the store's index or by another replica's owner token): its samples are held in
@@ -25,10 +27,16 @@ change of the view (and every ``RECONCILE_S``), moves sessions to where the view
   session marked released, then :meth:`Replica.close` withdraws the owner tokens and the
   replica's token: the others take its sessions by the same steps.
 - **Fenced**: a write the store refused (``on_fenced``) means another replica took those
-  sessions over; they are closed here (``evap_cluster_fenced_total``).
+  sessions over; they are closed here (``evap_cluster_fenced_total``). So are the sessions
+  held here whose owner token another replica declared and whose stored generation is newer
+  than ours (``RedisStore.superseded``, asked at once, not at the next write).
+
+- **The id**: claimed in Redis (:mod:`.claim`) before anything is declared in Zenoh, so of
+  two processes started at once with one id exactly one starts; released after the token.
 
 The core never imports this module; the app wires it when ``EVAP_REPLICA_ID`` is set.
-May import Zenoh, the core's session store and bridge, the Redis store, and :mod:`.membership`.
+May import Zenoh, the core's session store and bridge, the Redis store, :mod:`.membership`
+and :mod:`.claim`.
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from service.cluster.claim import IdClaim
 from service.cluster.membership import Membership, View
 from service.cluster.ownership import REPLICA_ID
 
@@ -109,14 +118,24 @@ class Replica:
         self.isolated = False  # the link to the router is down: this replica owns nothing
         self._transports = None
         self._rejoining: asyncio.Task | None = None
+        self.claim = IdClaim(state, self.replica_id)  # the id's claim in Redis (.claim)
+        self._suspect: set[str] = set()  # held here, another owner seen: superseded?
 
     # --- life cycle ---------------------------------------------------------------------
     async def start(self) -> View:
-        """Watch owner tokens, join (:class:`ClusterError` if refused), then reconcile."""
+        """Claim the id in Redis, watch owner tokens, join (:class:`ClusterError` if
+        refused, nothing left claimed or declared), then reconcile."""
         self._loop = asyncio.get_running_loop()
+        # Before anything is declared: of two processes started at once with one id, the one
+        # that loses the claim stops here (the liveliness check cannot tell them apart).
+        await asyncio.to_thread(self.claim.acquire)
         self.state.on_fenced = self._on_fenced_thread
-        self._owner_sub = self.z.liveliness().declare_subscriber(
-            OWNERS_KEY, self._on_owner_token, history=True)
+        try:
+            self._owner_sub = self.z.liveliness().declare_subscriber(
+                OWNERS_KEY, self._on_owner_token, history=True)
+        except BaseException:
+            await asyncio.to_thread(self.claim.release)
+            raise
         try:
             # The owner tokens live now, before any take-over is decided: the subscriber's
             # history arrives when it arrives, a get answers once every router has.
@@ -125,7 +144,9 @@ class Replica:
             view = await self.membership.start()
         except BaseException:
             await asyncio.to_thread(self._owner_sub.undeclare)
+            await asyncio.to_thread(self.claim.release)
             raise
+        self.claim.start()
         self._transports = self.z.info.declare_transport_events_listener(self._on_transport)
         self.bridge.placement = self.sessions.placement = self
         self._task = self._loop.create_task(self._reconcile_forever())
@@ -159,6 +180,7 @@ class Replica:
         if self._owner_sub is not None:
             await asyncio.to_thread(self._owner_sub.undeclare)
             self._owner_sub = None
+        await asyncio.to_thread(self.claim.release)  # after the token: the id is free now
 
     async def hold_if_known(self, sid: str) -> bool:
         """A session of ours not open here: if another replica holds its owner token or the
@@ -229,6 +251,13 @@ class Replica:
                     self.replica_id, sorted(view.members))
         self._wake.set()
 
+    def _ours_after_joins(self, sid: str) -> bool:
+        """Ours also once the replicas being synced join (:mod:`.membership`): a session such
+        a joiner will own is not taken here meanwhile; it would be released again at once,
+        and two replicas back from losing the router would each take everything (seen: each
+        claimed all 16 sessions, and a stale claim's owner was fenced mid-stream)."""
+        return self.membership.owner_after_joins(sid) == self.replica_id
+
     # --- callbacks ----------------------------------------------------------------------
     def _on_change(self, view: View, joined: frozenset[str], left: frozenset[str]) -> None:
         self._known_at = 0.0  # read the store's index again before deciding
@@ -266,6 +295,8 @@ class Replica:
         owners = self._owners.setdefault(sid, set())
         if alive:
             owners.add(rid)
+            if rid != self.replica_id and sid in self._tokens:
+                self._suspect.add(sid)  # the reconcile asks the store whose claim is newer
             if len(owners) > 1 and sid not in self.two_owners:
                 self.two_owners.add(sid)
                 self.metrics.cluster_two_owners.inc()
@@ -316,13 +347,21 @@ class Replica:
             self.ready = True
 
     async def _reconcile(self) -> None:
+        if self._suspect:
+            # Another replica owns a session held here: if it claimed it after us, our copy
+            # is stale; close it now rather than at our next write (which comes only with a
+            # sample: meanwhile this copy would apply samples that the store never keeps).
+            suspect, self._suspect = sorted(self._suspect), set()
+            stale = await asyncio.to_thread(self.state.superseded, suspect)
+            if stale:
+                self._fenced(stale)
         if time.monotonic() - self._known_at > KNOWN_REFRESH_S:
             self._known = await asyncio.to_thread(self.state.stored_ids)
             self._known_at = time.monotonic()
         open_ids = {s.id for s in self.sessions.values() if not s.closed}
         # Sessions this replica should own but does not hold: take them.
         for sid in (self._known | set(self._owners)) - open_ids:
-            if self.is_local(sid):
+            if self.is_local(sid) and self._ours_after_joins(sid):
                 self._admit(sid)
         # Held sessions no longer ours (the view moved on): their samples stay in the ring.
         for sid in [x for x in self._holding if not self.is_local(x)]:
@@ -341,6 +380,10 @@ class Replica:
     async def _release(self, moving: list[Session]) -> None:
         if not moving:
             return
+        # What the Zenoh thread accepted while these were ours is applied first (it may have
+        # come before the new owner's subscriber existed); from the view change on, their
+        # samples go to the ring.
+        self.bridge.drain_inbox()
         deadline = time.monotonic() + RELEASE_IDLE_S
         while any(not s.queue.idle for s in moving) and time.monotonic() < deadline:
             await asyncio.sleep(0.005)
@@ -355,6 +398,9 @@ class Replica:
                       "written: %s); retrying", self.replica_id, len(moving),
                       self.snapshotter.last_error)
             return
+        # Diagnostics: the samples kept here after each one's last applied; the new owner's
+        # "kept samples applied" should match (a handoff that loses samples shows here).
+        kept = self.bridge.count_kept({s.id: s.stamp for s in moving})
         for s in moving:
             if not s.closed:
                 self.sessions.hand_over(s, self.membership.owner(s.id))
@@ -362,14 +408,17 @@ class Replica:
         for sid in ids:
             self._undeclare(sid)
         self.metrics.cluster_handoffs.labels(direction="out").inc(len(ids))
-        log.info("replica %s handed over %d sessions", self.replica_id, len(ids))
+        log.info("replica %s handed over %d sessions (%d of their samples kept here after the "
+                 "last one applied)", self.replica_id, len(ids), kept)
 
     async def _take(self) -> None:
         now = time.monotonic()
         ready, waiting = [], 0
         for sid, since in self._holding.items():
             others = self._owners.get(sid, set()) - {self.replica_id}
-            if not others or now - since > self.settings.handoff_wait_s:
+            if not self._ours_after_joins(sid):  # a joiner's once synced: wait for the view
+                waiting += 1
+            elif not others or now - since > self.settings.handoff_wait_s:
                 ready.append(sid)
             else:
                 waiting += 1
@@ -414,9 +463,11 @@ class Replica:
                 self._declare(sid)
         self.metrics.cluster_handoffs.labels(direction="in").inc(len(ready))
         self.metrics.cluster_replayed.inc(replayed)
+        oldest = self.bridge.oldest_foreign()
         log.info("replica %s took %d sessions (%d restored, %d after a crash; %d kept samples "
-                 "applied; %d still waiting for their owner)", self.replica_id, len(ready),
-                 len(released), len(crashed), replayed, waiting)
+                 "applied; %d still waiting for their owner; ring from stamp %s)",
+                 self.replica_id, len(ready), len(released), len(crashed), replayed, waiting,
+                 None if oldest is None else oldest[0])
 
 
 async def start_replica(settings: Settings, sessions: SessionStore, bridge: ZenohBridge,
