@@ -26,7 +26,11 @@ services (the same settings, Zenoh on in both, but the keys file) and alternates
 ``auth_check_us``, the access check of one request measured in this process (keys off and
 on, a file of 100 keys), and ``auth_check_share_of_request``, what it adds to a request as a
 share of a keys-off request's time (the legs' noise is larger than 5 %: this says what the
-keys themselves cost). The Zenoh legs run on the service
+keys themselves cost), and ``keys_on_over_off_by_server_cpu``: the same ratio by the
+server's own CPU time per sample applied (``/proc/PID/stat``), with each leg's
+``server_cpu_s``. Where the server had the same CPU time in every leg (it is saturated), a
+difference in samples/s is one in the service's cost per sample, not in what the load
+generator left it. The Zenoh legs run on the service
 without keys (HTTP keys play no part there). ``--pin`` runs the services on CPU 0 and wrk on
 CPU 1: on two cores, a leg's rate then depends less on how the scheduler shares them.
 
@@ -59,7 +63,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from benchmarks.harness import ROOT, pinned, start_service, start_uvicorn, wait_for
+from benchmarks.harness import ROOT, Uvicorn, pinned, start_service, start_uvicorn, wait_for
 from clients.subscribe import peer_config
 
 N_SESSIONS = 64
@@ -113,8 +117,17 @@ def _applied(http: httpx.Client, backend: str, transport: str) -> float:
     return 0.0
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far, all its threads [s]."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def bench_http(url: str, backend: str, seconds: float, threads: int,
-               key: str | None = None, cpus: set[int] | None = None) -> dict:
+               key: str | None = None, cpus: set[int] | None = None,
+               pid: int | None = None) -> dict:
+    """wrk on the sample endpoint; with the server's ``pid``, also the server's CPU time per
+    sample applied (steadier than samples/s where the load generator shares the cores)."""
     headers = {"Authorization": f"Bearer {key}"} if key else {}
     with httpx.Client(base_url=url, timeout=30.0, headers=headers) as http:
         ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
@@ -127,8 +140,10 @@ def bench_http(url: str, backend: str, seconds: float, threads: int,
                            "headers": _lua_headers(key)})
         cmd = [ensure_wrk(), f"-t{threads}", f"-c{N_SESSIONS}", f"-d{seconds:g}s", "--latency",
                "-s", f.name, url]
+        cpu0 = cpu_seconds(pid) if pid else None
         out = subprocess.run(cmd, capture_output=True, text=True, check=True,
                              preexec_fn=pinned(cpus)).stdout
+        cpu = cpu_seconds(pid) - cpu0 if pid else None
         os.unlink(f.name)
         applied = _applied(http, backend, "http") - before
         for sid in ids:
@@ -142,7 +157,10 @@ def bench_http(url: str, backend: str, seconds: float, threads: int,
             "non_2xx": int(non2xx.group(1)) if non2xx else 0, "samples_applied": applied,
             "sessions": N_SESSIONS, "connections": N_SESSIONS, "wrk_threads": threads,
             "seconds": seconds, "command": " ".join(cmd[:-3] + ["-s", "post.lua", url]),
-            "wrk_cpus": None if cpus is None else sorted(cpus)}
+            "wrk_cpus": None if cpus is None else sorted(cpus),
+            "server_cpu_s": cpu,
+            "server_cpu_us_per_sample": cpu / applied * 1e6 if cpu is not None and applied
+            else None}
 
 
 def bench_baseline(seconds: float, threads: int, log_dir: Path, pin: dict | None = None) -> dict:
@@ -286,19 +304,22 @@ def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window:
                       "each_run": bursts}}
 
 
-def bench_keys(url_off: str, url_on: str, key: str, key_file: Path, backend: str, a,
+def bench_keys(off: Uvicorn, on: Uvicorn, key: str, key_file: Path, backend: str, a,
                label: str) -> dict:
     """wrk legs alternated between the service without keys and the one with them, in the
     order off-on, on-off, off-on, ... so that neither always runs first."""
     legs: dict[str, list[dict]] = {"off": [], "on": []}
     for r in range(a.keys_rounds):
-        pair = (("off", url_off), ("on", url_on))
-        for mode, url in (pair if r % 2 == 0 else pair[::-1]):
+        pair = (("off", off), ("on", on))
+        for mode, server in (pair if r % 2 == 0 else pair[::-1]):
             print(f"{label}: HTTP with wrk for {a.seconds:g} s, keys {mode} "
                   f"({r + 1}/{a.keys_rounds}) ...", file=sys.stderr)
-            legs[mode].append(bench_http(url, backend, a.seconds, a.wrk_threads,
-                                         key if mode == "on" else None, a.pin.get("client")))
+            legs[mode].append(bench_http(server.url, backend, a.seconds, a.wrk_threads,
+                                         key if mode == "on" else None, a.pin.get("client"),
+                                         server.proc.pid))
     med = {mode: float(np.median([leg["samples_per_s"] for leg in runs]))
+           for mode, runs in legs.items()}
+    cpu = {mode: float(np.median([leg["server_cpu_us_per_sample"] for leg in runs]))
            for mode, runs in legs.items()}
     pairs = [on["samples_per_s"] / off["samples_per_s"]
              for on, off in zip(legs["on"], legs["off"], strict=True)]
@@ -306,6 +327,13 @@ def bench_keys(url_off: str, url_on: str, key: str, key_file: Path, backend: str
     return {"samples_per_s_median_keys_off": med["off"], "samples_per_s_median_keys_on": med["on"],
             "keys_on_over_off": med["on"] / med["off"] if med["off"] else None,
             "keys_on_over_off_per_round": pairs,
+            # the same ratio by the server's own CPU time: samples per CPU second, keys on
+            # over off (what the service can serve where the CPU is its limit)
+            "server_cpu_us_per_sample_median": cpu,
+            "keys_on_over_off_by_server_cpu": cpu["off"] / cpu["on"],
+            "keys_on_over_off_by_server_cpu_per_round": [
+                o["server_cpu_us_per_sample"] / n["server_cpu_us_per_sample"]
+                for n, o in zip(legs["on"], legs["off"], strict=True)],
             "auth_check_us": check,
             # what the check adds to one request, as a share of a keys-off request's time
             "auth_check_share_of_request": (check["keys_on"] - check["keys_off"]) * 1e-6
@@ -411,8 +439,8 @@ def main(argv: list[str] | None = None) -> dict:
         res = {}
         try:
             if not a.no_http and a.keys == "both":
-                res["http_keys"] = bench_keys(server.url, keyed.url, key, tmp / "keys.txt",
-                                              backend, a, label)
+                res["http_keys"] = bench_keys(server, keyed, key, tmp / "keys.txt", backend, a,
+                                              label)
             elif not a.no_http:
                 print(f"{label}: HTTP with wrk for {a.seconds:g} s (keys {a.keys}) ...",
                       file=sys.stderr)

@@ -230,6 +230,15 @@ class _Stream:
                                "recent": self.raw[lo:k + 1]})
 
 
+def _store_at(tmp_path, s: _Stream, k: int):
+    """A store open on a new file that holds ``s`` at ``k``: (path, s, store)."""
+    path = tmp_path / "st.sqlite"
+    store = SQLiteStore(path)
+    store.open()
+    store.write([s.record(k)], [])
+    return path, s, store
+
+
 def _same(a: SessionRecord, b: SessionRecord) -> None:
     assert (a.session_id, a.k) == (b.session_id, b.k)
     assert a.ring.shape == b.ring.shape and a.ring.tobytes() == b.ring.tobytes()
@@ -278,11 +287,7 @@ def test_snapshots_append_rows_and_read_back_whole_records(tmp_path):
 def test_a_snapshot_writes_only_the_new_rows(tmp_path):
     """A session one sample further on adds a chunk of one row (and rewrites its small
     record); the chunk written before stays as it was."""
-    path = tmp_path / "st.sqlite"
-    s = _Stream("a", seed=3)
-    store = SQLiteStore(path)
-    store.open()
-    store.write([s.record(100)], [])
+    path, s, store = _store_at(tmp_path, _Stream("a", seed=3), k=100)
     with sqlite3.connect(path) as db:
         before = db.execute("SELECT rowid, k_lo, k_hi, data FROM row_chunks").fetchall()
     store.write([s.record(101)], [])
@@ -300,11 +305,7 @@ def test_a_snapshot_writes_only_the_new_rows(tmp_path):
 def test_a_failed_write_leaves_the_rows_as_they_were(tmp_path):
     """A write that SQLite aborts half way (a trigger stands in for a full disk) changes
     nothing; the next one appends from what the file really holds."""
-    path = tmp_path / "st.sqlite"
-    s = _Stream("a", seed=4)
-    store = SQLiteStore(path)
-    store.open()
-    store.write([s.record(10)], [])
+    path, s, store = _store_at(tmp_path, _Stream("a", seed=4), k=10)
     with sqlite3.connect(path) as db:
         db.execute("CREATE TRIGGER full BEFORE INSERT ON row_chunks WHEN NEW.k_hi = 20 "
                    "BEGIN SELECT RAISE(ABORT, 'disk full'); END")
