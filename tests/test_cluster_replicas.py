@@ -156,6 +156,11 @@ class Plant:
         with self.lock:
             self.errors.setdefault(msg["session_id"], []).append(msg)
 
+    def wait_matching(self) -> None:
+        """Until every publisher reaches a replica's subscriber (the router propagates it)."""
+        wait_for(lambda: all(p.matching_status.matching for p in self.pubs.values()), 30,
+                 "the replicas' subscribers")
+
     def ks(self, sid: str) -> list[int]:
         with self.lock:
             return [m["k"] for _, m in self.x_hat[sid]]
@@ -331,8 +336,7 @@ def test_each_sample_is_applied_at_its_owner_only(cluster, sessions):
     data = experiments(N_SESSIONS, 20, seed=211)
     plant = Plant(cluster.endpoint, sessions)
     try:
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replicas' subscribers")
+        plant.wait_matching()
         stream(plant, sessions, data, range(20))
         wait_for(lambda: all(len(plant.ks(s)) == 20 for s in sessions), 60, "every estimate")
         for sid in sessions:
@@ -402,8 +406,7 @@ def test_sigterm_hands_over_every_sample_exactly_once_in_order(cluster, sessions
         assert r.status_code == 201, r.text
     web = HttpStreamer(list(servers.values()), http_sessions, seed=217)
     try:
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replicas' subscribers")
+        plant.wait_matching()
         web.start()
         at_sigterm: dict[str, int] = {}
 
@@ -474,8 +477,7 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
         servers["r2"].proc.send_signal(signal.SIGKILL)
 
     try:
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replicas' subscribers")
+        plant.wait_matching()
         stream(plant, sessions, data, range(T1), at={kill_at: kill})
         servers["r2"].proc.wait(10)
         survivors = [servers["r1"], servers["r3"]]
@@ -567,8 +569,7 @@ def test_joins_and_leaves_while_streaming_fast_lose_no_sample(cluster, sessions)
     plant = Plant(cluster.endpoint, sessions)
     k0 = 0
     try:
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replicas' subscribers")
+        plant.wait_matching()
         for cycle in range(10):
             done, rounds = threading.Event(), []
             streamer = threading.Thread(target=stream, args=(plant, sessions, data,
@@ -607,8 +608,7 @@ def test_a_fenced_write_closes_the_session_and_two_owners_are_counted(cluster):
     other = RedisStore(cluster.state_url(4))
     try:
         wait_for(lambda: (c := cluster_status(srv)) and c["ready"], 30, "the replica")
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replica's subscriber")
+        plant.wait_matching()
         data = experiments(2, 10, seed=214)
         stream(plant, ["fenced-1", "fenced-2"], data, range(5))
         wait_for(lambda: len(plant.ks("fenced-1")) == 5 and len(plant.ks("fenced-2")) == 5,
@@ -716,8 +716,7 @@ def test_a_replica_that_loses_the_router_owns_nothing_until_it_is_back(cluster):
     data = experiments(len(sids), 20, seed=218)
     plant = Plant(cluster.endpoint, sids)
     try:
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replicas' subscribers")
+        plant.wait_matching()
         stream(plant, sids, data, range(10))
         wait_for(lambda: all(len(plant.ks(s)) == 10 for s in sids), 30, "the estimates")
         plant.close()
@@ -735,8 +734,7 @@ def test_a_replica_that_loses_the_router_owns_nothing_until_it_is_back(cluster):
                      "the replica to see the router again")
         wait_for(lambda: settled(servers.values(), set(servers)), 60, "the view again")
         plant = Plant(cluster.endpoint, sids)
-        wait_for(lambda: all(p.matching_status.matching for p in plant.pubs.values()), 30,
-                 "the replicas' subscribers")
+        plant.wait_matching()
         stream(plant, sids, data, range(10, 20))
         wait_answered(plant, sids, 19, servers, set(servers), 30, "the estimates")
         for sid in sids:
