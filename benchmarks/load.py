@@ -18,25 +18,15 @@ loopback, multicast off), then:
   published as fast as the peer can, ``--burst-runs`` runs, each with fresh sessions).
 
 The cost of access keys (SPEC 7): ``--keys on`` runs the HTTP legs against a service with a
-keys file (every request carries ``Authorization: Bearer``); ``--keys both`` starts both
-services (the same settings, Zenoh on in both, but the keys file) and alternates their wrk legs
-(off-on, then on-off, ...: neither always goes first),
-``--keys-rounds`` rounds each, and reports each leg, the medians,
-``keys_on_over_off`` (keys-on samples/s over keys-off) and its value per round; beside them,
-``auth_check_us``, the access check of one request measured in this process (keys off and
-on, a file of 100 keys), and ``auth_check_share_of_request``, what it adds to a request as a
-share of a keys-off request's time (the legs' noise is larger than 5 %: this says what the
-keys themselves cost), and ``keys_on_over_off_by_server_cpu``: the same ratio by the
-server's own CPU time per sample applied (``/proc/PID/stat``), with each leg's
-``server_cpu_s``. Where the server had the same CPU time in every leg (it is saturated), a
-difference in samples/s is one in the service's cost per sample, not in what the load
-generator left it. The Zenoh legs run on the service
-without keys (HTTP keys play no part there). ``--pin`` runs the services on CPU 0 and wrk on
-CPU 1: on two cores, a leg's rate then depends less on how the scheduler shares them.
+keys file (every request carries ``Authorization: Bearer``). ``--keys both`` runs
+:mod:`benchmarks.keys` first, its ``--keys-rounds`` rounds of a fresh pair of services (without
+keys and with, the same settings otherwise) and, with ``--keys-control``, the A/A rounds that
+show the method's noise floor; its result is ``http_keys`` (``keys_on_over_off``: the median of
+the rounds' ratios, with a bootstrap 95 % interval). The Zenoh legs run on the service without
+keys (HTTP keys play no part there). ``--pin`` runs the services on CPU 0 and wrk on CPU 1.
 
-    python -m benchmarks.load --backends ekf --keys both --seconds 10 --no-zenoh
-    python -m benchmarks.load --backends ekf --keys both --keys-rounds 8 --seconds 10 \
-        --no-zenoh --pin
+    python -m benchmarks.load --backends ekf --keys both --keys-rounds 16 --seconds 6 \
+        --keys-control --no-zenoh
 
 The meta-filter needs a model: ``--model`` (default the shipped ``models/meta_filter.pt``);
 if it is missing, an untrained model of ``--preset`` (the shipped architecture) is exported
@@ -63,7 +53,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from benchmarks.harness import ROOT, Uvicorn, pinned, start_service, start_uvicorn, wait_for
+from benchmarks.harness import ROOT, pinned, start_service, start_uvicorn, wait_for
+from benchmarks.keys import cost_of_keys
 from clients.subscribe import peer_config
 
 N_SESSIONS = 64
@@ -304,70 +295,6 @@ def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window:
                       "each_run": bursts}}
 
 
-def bench_keys(off: Uvicorn, on: Uvicorn, key: str, key_file: Path, backend: str, a,
-               label: str) -> dict:
-    """wrk legs alternated between the service without keys and the one with them, in the
-    order off-on, on-off, off-on, ... so that neither always runs first."""
-    legs: dict[str, list[dict]] = {"off": [], "on": []}
-    for r in range(a.keys_rounds):
-        pair = (("off", off), ("on", on))
-        for mode, server in (pair if r % 2 == 0 else pair[::-1]):
-            print(f"{label}: HTTP with wrk for {a.seconds:g} s, keys {mode} "
-                  f"({r + 1}/{a.keys_rounds}) ...", file=sys.stderr)
-            legs[mode].append(bench_http(server.url, backend, a.seconds, a.wrk_threads,
-                                         key if mode == "on" else None, a.pin.get("client"),
-                                         server.proc.pid))
-    med = {mode: float(np.median([leg["samples_per_s"] for leg in runs]))
-           for mode, runs in legs.items()}
-    cpu = {mode: float(np.median([leg["server_cpu_us_per_sample"] for leg in runs]))
-           for mode, runs in legs.items()}
-    pairs = [on["samples_per_s"] / off["samples_per_s"]
-             for on, off in zip(legs["on"], legs["off"], strict=True)]
-    check = auth_check_us(key_file)
-    return {"samples_per_s_median_keys_off": med["off"], "samples_per_s_median_keys_on": med["on"],
-            "keys_on_over_off": med["on"] / med["off"] if med["off"] else None,
-            "keys_on_over_off_per_round": pairs,
-            # the same ratio by the server's own CPU time: samples per CPU second, keys on
-            # over off (what the service can serve where the CPU is its limit)
-            "server_cpu_us_per_sample_median": cpu,
-            "keys_on_over_off_by_server_cpu": cpu["off"] / cpu["on"],
-            "keys_on_over_off_by_server_cpu_per_round": [
-                o["server_cpu_us_per_sample"] / n["server_cpu_us_per_sample"]
-                for n, o in zip(legs["on"], legs["off"], strict=True)],
-            "auth_check_us": check,
-            # what the check adds to one request, as a share of a keys-off request's time
-            "auth_check_share_of_request": (check["keys_on"] - check["keys_off"]) * 1e-6
-            * med["off"] if med["off"] else None,
-            "rounds": a.keys_rounds, "legs": legs}
-
-
-def auth_check_us(key_file: Path, n: int = 20000) -> dict:
-    """The access check of one sample request (:func:`service.access.authorize` on its ASGI
-    scope, as the fast path runs it), in this process: keys off (a loopback client) and on
-    (a bearer key of ``key_file``, a file of 100 keys), in microseconds per call."""
-    from service.access import Access, Role, authorize
-    from service.access.keyfile import add_key
-
-    many = key_file.with_name("keys-100.txt")
-    keys = [add_key(many, f"t{i}", Role.writer) for i in range(100)]
-    scope = {"type": "http", "method": "POST", "client": ("127.0.0.1", 50000),
-             "path": "/sessions/s/samples", "headers": [(b"host", b"127.0.0.1"),
-                                                         (b"content-type", b"application/json")]}
-    keyed = {**scope, "headers": [*scope["headers"],
-                                  (b"authorization", f"Bearer {keys[57]}".encode())]}
-    out = {}
-    for mode, access, sc in (("keys_off", Access(), scope), ("keys_on", Access(many), keyed)):
-        authorize(sc, access, Role.writer)  # warm
-        best = float("inf")
-        for _ in range(5):  # the best of five: the check's own cost, not the machine's noise
-            t0 = time.perf_counter()
-            for _ in range(n):
-                authorize(sc, access, Role.writer)
-            best = min(best, (time.perf_counter() - t0) / n)
-        out[mode] = best * 1e6
-    return out
-
-
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.load", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -384,8 +311,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--no-zenoh", action="store_true", help="skip the Zenoh legs")
     ap.add_argument("--keys", choices=("off", "on", "both"), default="off",
                     help="HTTP legs without access keys, with them, or both alternated")
-    ap.add_argument("--keys-rounds", type=int, default=2,
-                    help="--keys both: wrk legs of each, alternated (default: %(default)s)")
+    ap.add_argument("--keys-rounds", type=int, default=16,
+                    help="--keys both: rounds of a fresh pair (default: %(default)s)")
+    ap.add_argument("--keys-control", action="store_true",
+                    help="--keys both: interleave A/A rounds (the noise floor)")
     ap.add_argument("--pin", action="store_true",
                     help="services on CPU 0 only, wrk on CPU 1 only (a 2-core machine: the "
                          "legs then do not share a core's scheduling with the load generator)")
@@ -422,7 +351,7 @@ def main(argv: list[str] | None = None) -> dict:
     runs = [(backend, kv) for backend in backends
             for kv in (kv_caches if backend == "meta_filter" else ["float32"])]
     key = None
-    if a.keys != "off":
+    if a.keys == "on":
         from service.access.keyfile import Role, add_key
 
         key = add_key(tmp / "keys.txt", "bench", Role.writer)
@@ -432,20 +361,20 @@ def main(argv: list[str] | None = None) -> dict:
                    EVAP_MICROBATCH_MS=a.microbatch_ms, EVAP_THREADS=a.threads,
                    EVAP_MAX_SESSIONS="512", EVAP_KV_CACHE=kv_cache)
         cpus = a.pin.get("service")
-        server = start_service(tmp, cpus=cpus, EVAP_ZENOH="on", **env)
-        # the same settings, Zenoh included (it publishes every estimate), but the keys file
-        keyed = start_service(tmp, cpus=cpus, EVAP_ZENOH="on",
-                              EVAP_API_KEYS=str(tmp / "keys.txt"), **env) if key else None
         res = {}
+        if not a.no_http and a.keys == "both":  # fresh pairs of its own, before the rest
+            res["http_keys"] = cost_of_keys(backend, a.keys_rounds, a.seconds, a.wrk_threads,
+                                            env, control=a.keys_control,
+                                            client_cpus=a.pin.get("client"), service_cpus=cpus,
+                                            log_dir=tmp, label=label)
+        # Zenoh on (it publishes every estimate); with --keys on, the keys file
+        server = start_service(tmp, cpus=cpus, EVAP_ZENOH="on", **env,
+                               **({"EVAP_API_KEYS": str(tmp / "keys.txt")} if key else {}))
         try:
-            if not a.no_http and a.keys == "both":
-                res["http_keys"] = bench_keys(server, keyed, key, tmp / "keys.txt", backend, a,
-                                              label)
-            elif not a.no_http:
+            if not a.no_http and a.keys != "both":
                 print(f"{label}: HTTP with wrk for {a.seconds:g} s (keys {a.keys}) ...",
                       file=sys.stderr)
-                url = keyed.url if key else server.url
-                res["http"] = {**bench_http(url, backend, a.seconds, a.wrk_threads, key,
+                res["http"] = {**bench_http(server.url, backend, a.seconds, a.wrk_threads, key,
                                             a.pin.get("client")), "keys": a.keys}
             if not a.no_zenoh:
                 print(f"{label}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed "
@@ -454,8 +383,6 @@ def main(argv: list[str] | None = None) -> dict:
                                            a.zenoh_samples, a.zenoh_window, a.burst_runs)
         finally:
             server.stop()
-            if keyed is not None:
-                keyed.stop()
         out["backends"][label] = res
     out["machine"]["loadavg_after"] = os.getloadavg()
     text = json.dumps(out, indent=2)
