@@ -367,6 +367,9 @@ def main(argv: list[str] | None = None) -> dict:
                                             env, control=a.keys_control,
                                             client_cpus=a.pin.get("client"), service_cpus=cpus,
                                             log_dir=tmp, label=label)
+        if a.no_zenoh and (a.no_http or a.keys == "both"):
+            out["backends"][label] = res
+            continue
         # Zenoh on (it publishes every estimate); with --keys on, the keys file
         server = start_service(tmp, cpus=cpus, EVAP_ZENOH="on", **env,
                                **({"EVAP_API_KEYS": str(tmp / "keys.txt")} if key else {}))
