@@ -110,7 +110,11 @@ def via_zenoh(c: EvapClient, connect: list[str], sid: str, data: dict, rate: flo
         subs = [session.declare_subscriber(
             f"evap/{sid}$*/{topic}", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
             for topic in ("x_hat", "error")]
-        pub = session.declare_publisher(f"evap/{sid}/samples")
+        # Blocking congestion control: Zenoh's default (drop) lets a congested link, at a
+        # router or the service, drop a sample, and the estimates then skip one.
+        pub = session.declare_publisher(f"evap/{sid}/samples",
+                                        congestion_control=zenoh.CongestionControl.BLOCK,
+                                        reliability=zenoh.Reliability.RELIABLE)
         deadline = time.monotonic() + timeout
         # The service drops what it publishes before it knows our subscriber: feed a probe
         # session over HTTP until one of its estimates reaches us, then stream for real.
