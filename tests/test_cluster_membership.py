@@ -234,3 +234,49 @@ def test_the_router_stamps_samples_alike_for_every_subscriber(cluster):
     finally:
         for z in (*replicas, plant):
             z.close()
+
+
+@pytest.mark.parametrize("congestion", ["BLOCK", "DROP"])
+def test_a_stalled_subscriber_loses_only_samples_put_with_drop(cluster, congestion):
+    """Why plants publish samples with blocking congestion control (docs/cluster.md): while a
+    subscriber's Zenoh thread stalls (a replica restoring sessions under the GIL), the router
+    drops the messages it cannot queue for it if they were put with Zenoh's default, drop;
+    with block, the publisher waits and the subscriber gets every one."""
+    import zenoh
+
+    from service.cluster.membership import client_config
+
+    n, stall_at, stall_s = 50000, 100, 3.0  # 10 MB: more than the buffers on the way hold
+    got, stalled = [], threading.Event()
+
+    def on_sample(_sample) -> None:
+        got.append(1)
+        if len(got) == stall_at:
+            stalled.set()
+            time.sleep(stall_s)
+
+    replica = zenoh.open(client_config([cluster.endpoint]))
+    plant = zenoh.open(client_config([cluster.endpoint]))
+    try:
+        sub = replica.declare_subscriber("evap/s/samples", on_sample)
+        pub = plant.declare_publisher("evap/s/samples", congestion_control=getattr(
+            zenoh.CongestionControl, congestion), reliability=zenoh.Reliability.RELIABLE)
+        wait_for(lambda: pub.matching_status.matching, timeout=10, what="the subscriber")
+        for _ in range(n):
+            pub.put(b"x" * 200)
+        assert stalled.wait(10)
+
+        def settled() -> bool:  # nothing more arrives for half a second
+            before = len(got)
+            time.sleep(0.5)
+            return len(got) == before and not (congestion == "BLOCK" and before < n)
+
+        wait_for(settled, timeout=60, what="the last samples")
+        if congestion == "BLOCK":
+            assert len(got) == n
+        else:
+            assert len(got) < n  # the router dropped some: no replica would have them
+        sub.undeclare()
+    finally:
+        for z in (replica, plant):
+            z.close()
