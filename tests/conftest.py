@@ -155,6 +155,16 @@ def metric(text: str, sample: str) -> float:
     return 0.0
 
 
+def sample_publisher(session, key: str):
+    """A plant's publisher of samples: blocking congestion control, reliable. With Zenoh's
+    default (drop), a message that cannot be queued within a millisecond (the service's
+    Zenoh thread busy) is dropped, and a test counting estimates would miss one."""
+    import zenoh
+
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
 @contextlib.contextmanager
 def zenoh_peer(server: Server, key: str = "evap/*/x_hat"):
     """A Zenoh peer connected to ``server`` with everything on ``key`` queued as ``(key, JSON)``;

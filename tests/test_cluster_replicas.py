@@ -39,6 +39,7 @@ from conftest import (
     free_port,
     metric,
     reference_estimates,
+    sample_publisher,
     start_server,
     wait_for,
 )
@@ -144,12 +145,10 @@ class Plant:
         self.errors: dict[str, list[dict]] = {s: [] for s in sids}
         self.subs = [self.session.declare_subscriber("evap/*/x_hat", self._on_x_hat),
                      self.session.declare_subscriber("evap/*/error", self._on_error)]
-        # Blocking congestion control, as a plant that must not lose a sample publishes:
-        # with Zenoh's default (drop), the router may drop a message queued for a replica
-        # that is busy (restarting, restoring), and no replica then has it.
-        self.pubs = {s: self.session.declare_publisher(
-            f"evap/{s}/samples", congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE) for s in sids}
+        # Blocking congestion control: with Zenoh's default (drop), the router may drop a
+        # message queued for a replica that is busy (restarting, restoring), and no replica
+        # then has it (test_cluster_membership: a stalled subscriber).
+        self.pubs = {s: sample_publisher(self.session, f"evap/{s}/samples") for s in sids}
 
     def _on_x_hat(self, sample) -> None:
         msg = json.loads(sample.payload.to_bytes())

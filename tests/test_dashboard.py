@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from conftest import ROOT, experiments, wait_for, zenoh_peer
+from conftest import ROOT, experiments, sample_publisher, wait_for, zenoh_peer
 
 from service import plant
 from service.sessions import RateMeter
@@ -213,7 +213,7 @@ def test_session_plots_gain_samples_over_http_and_zenoh(page, server, http):
     http.post("/sessions", json={"backend": "meta_filter", "session_id": sid})
     http.post(f"/sessions/{sid}/samples", json=samples(data, range(30)))  # before the page
     with zenoh_peer(server) as (z, _):
-        pub = z.declare_publisher(f"evap/{sid}/samples")
+        pub = sample_publisher(z, f"evap/{sid}/samples")
         wait_for(lambda: pub.matching_status.matching, what="the service's subscriber")
         page.goto(f"{server.url}/dashboard/sessions/{sid}")
         wait_points(page, 30, 29)  # the ring buffer

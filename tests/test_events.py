@@ -11,7 +11,15 @@ import time
 import httpx
 import numpy as np
 import pytest
-from conftest import experiments, messages_on, metric, start_server, wait_for, zenoh_peer
+from conftest import (
+    experiments,
+    messages_on,
+    metric,
+    sample_publisher,
+    start_server,
+    wait_for,
+    zenoh_peer,
+)
 from sse_client import SSEReader
 
 QUEUE = 1000  # events per reader: one batch of samples (below the default 1024)
@@ -71,7 +79,7 @@ def test_one_event_per_estimate_in_order_across_transports_as_on_zenoh(server, h
     http.post("/sessions", json={"backend": "ekf", "session_id": sid})
     reader = SSEReader(events_url(server, sid))
     assert reader.status == 200 and reader.headers["content-type"].startswith("text/event-stream")
-    pub = session.declare_publisher(f"evap/{sid}/samples")
+    pub = sample_publisher(session, f"evap/{sid}/samples")
     wait_for(lambda: pub.matching_status.matching, what="the service's subscriber")
     from_zenoh = []
     for k in range(n):  # alternate transports, each sample after the previous estimate

@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from conftest import experiments, wait_for, zenoh_config
+from conftest import experiments, sample_publisher, wait_for, zenoh_config
 from tolerances import assert_float32_close
 
 
@@ -95,7 +95,7 @@ def test_zenoh_samples_of_many_sessions_share_model_calls(meta_server, model_pat
             "evap/*/x_hat",
             lambda s: got.get(str(s.key_expr).split("/")[1], []).append(
                 json.loads(s.payload.to_bytes())))
-        pubs = [z.declare_publisher(f"evap/zm-{i}/samples") for i in range(n)]
+        pubs = [sample_publisher(z, f"evap/zm-{i}/samples") for i in range(n)]
         wait_for(lambda: all(p.matching_status.matching for p in pubs), what="matching")
         # The service must know our subscriber before the samples (probe: one sample first).
         pubs[0].put(json.dumps({"u": data["u"][0, 0].tolist(), "y": data["y"][0, 0].tolist()}))
