@@ -9,6 +9,9 @@ session. Nothing here ever waits for a reader: a reader's queue holds at most
 ``evap_events_dropped_total``. So a slow or vanished reader costs a bounded queue and never
 slows the service. A reader is removed when its client disconnects, and its stream ends (after
 its queued events and an ``event: closed`` message) when the session is deleted or evicted.
+A replica also counts here the streams it relays from another replica
+(:meth:`EventHub.open_relayed`, :mod:`service.cluster.streams`): the same maximum, and the
+same end on an exit signal.
 
 Wire format, one event per estimate::
 
@@ -101,6 +104,7 @@ class EventHub:
         self.max_readers = settings.max_event_readers
         self.metrics = metrics
         self._readers: dict[str, set[Reader]] = {}
+        self._relayed: set = set()  # streams relayed from another replica (their ``end(why)``)
         self._count = 0
 
     def __len__(self) -> int:
@@ -109,9 +113,7 @@ class EventHub:
     def open(self, session: Session, with_sample: bool = False) -> Reader:
         if session.closed:
             raise session.closed_error()
-        if self._count >= self.max_readers:
-            raise TooManyReadersError(f"{self.max_readers} event streams are open (the maximum, "
-                                      "EVAP_MAX_EVENT_READERS)")
+        self._check_room()
         reader = Reader(session.id, self.queue_size, with_sample)
         self._readers.setdefault(session.id, set()).add(reader)
         self._set_count(self._count + 1)
@@ -128,6 +130,24 @@ class EventHub:
             if not readers:
                 del self._readers[reader.session_id]
         self._set_count(self._count - 1)
+
+    def open_relayed(self, stream) -> None:
+        """Count a stream this replica relays from the session's owner (an object with
+        ``end(why)``) against the same maximum; :meth:`end_all` ends it too."""
+        self._check_room()
+        self._relayed.add(stream)
+        self._set_count(self._count + 1)
+
+    def close_relayed(self, stream) -> None:
+        """Forget a relayed stream; idempotent."""
+        if stream in self._relayed:
+            self._relayed.discard(stream)
+            self._set_count(self._count - 1)
+
+    def _check_room(self) -> None:
+        if self._count >= self.max_readers:
+            raise TooManyReadersError(f"{self.max_readers} event streams are open (the maximum, "
+                                      "EVAP_MAX_EVENT_READERS)")
 
     def _set_count(self, n: int) -> None:
         self._count = n
@@ -164,6 +184,8 @@ class EventHub:
         for readers in self._readers.values():
             for r in readers:
                 r.end(why)
+        for stream in self._relayed:
+            stream.end(why)
 
     def end_on_exit_signals(self, loop: asyncio.AbstractEventLoop) -> None:
         """End every stream as soon as SIGINT or SIGTERM arrives, before the server's own
