@@ -3,7 +3,7 @@ its owner over Zenoh and answered as if local.
 
 :class:`Forwarding` is an ASGI middleware in front of the whole app (so in front of both the
 REST routers and the samples fast path: one function decides, :meth:`Forwarding.route`).
-For ``/sessions/<id>`` and ``/sessions/<id>/...`` (not ``/events``, a stream) it
+For ``/sessions/<id>`` and ``/sessions/<id>/...`` it
 authenticates the request as the app would (:func:`service.access.authorize`, so the tenant
 prefix of ``<id>`` is known), and then:
 
@@ -14,14 +14,17 @@ prefix of ``<id>`` is known), and then:
   address) goes as a Zenoh query to ``evap/@replicas/<owner>/http``; the owner runs it
   through its own app, with ``x-evap-forwarded: <this replica>`` (never forwarded again: a
   forwarded request for a session the owner does not hold either is a ``503`` with
-  ``Retry-After``, the view is settling) and its answer comes back unchanged.
+  ``Retry-After``, the view is settling) and its answer comes back unchanged;
+- ``GET /sessions/<id>/events`` of another replica's session: the same query, with a stream
+  key on which the owner puts the event stream's chunks, which this replica relays
+  (:mod:`.streams`).
 
 The owner checks the key again (the ``Authorization`` header travels with the request). The
 queryable answers any Zenoh participant the router lets query ``evap/@replicas/*/http``:
 give the router an access-control rule that only replicas may (docs/cluster.md).
 
-May import Zenoh, the core's access and error modules, the fast path's body reader, and
-the standard library.
+May import Zenoh, the core's access, error and event-stream modules, the fast path's body
+reader, :mod:`.streams` and the standard library.
 """
 
 from __future__ import annotations
@@ -38,7 +41,9 @@ import zenoh
 
 from service.access import Role, authorize
 from service.access.tenancy import namespaced
-from service.errors import EvapError
+from service.cluster.streams import OwnerStream, RelayedStream, Sender, check_stream_key
+from service.errors import EvapError, error_body
+from service.events import TooManyReadersError
 from service.fastpath import read_body
 
 if TYPE_CHECKING:
@@ -58,8 +63,8 @@ def http_key(replica_id: str) -> str:
     return f"evap/@replicas/{replica_id}/http"
 
 
-def path_session(scope: Scope) -> str | None:
-    """The ``<id>`` of ``/sessions/<id>`` or ``/sessions/<id>/...`` (not ``.../events``)."""
+def _session_path(scope: Scope) -> tuple[str, str] | None:
+    """``(<id>, <rest>)`` of ``/sessions/<id>`` or ``/sessions/<id>/<rest>``."""
     if scope["type"] != "http":
         return None
     path: str = scope["path"]
@@ -69,9 +74,19 @@ def path_session(scope: Scope) -> str | None:
     if not path.startswith(PREFIX):
         return None
     sid, _, rest = path[len(PREFIX):].partition("/")
-    if not sid or rest == "events":
-        return None
-    return sid
+    return (sid, rest) if sid else None
+
+
+def path_session(scope: Scope) -> str | None:
+    """The ``<id>`` of ``/sessions/<id>`` or ``/sessions/<id>/...``."""
+    parts = _session_path(scope)
+    return parts[0] if parts else None
+
+
+def is_event_stream(scope: Scope) -> bool:
+    """``GET /sessions/<id>/events``: relayed from its owner (a stream, not one answer)."""
+    parts = _session_path(scope)
+    return scope["method"] == "GET" and parts is not None and parts[1] == "events"
 
 
 async def _send(send: Send, status: int, headers: list[tuple[bytes, bytes]],
@@ -197,6 +212,9 @@ class Forwarding:
                                for k, v in scope["headers"] if k in _KEPT_HEADERS],
                    "client": list(scope["client"]) if scope.get("client") else None,
                    "body": base64.b64encode(body).decode(), "from": replica.replica_id}
+        if is_event_stream(scope):
+            await self._relay(replica, scope, receive, send, to, full, request)
+            return
         answer = await self._ask(replica.z, to, json.dumps(request))
         if answer is None:
             await _retry_later(send, f"the owner of session {full!r}, replica {to}, did not "
@@ -206,6 +224,41 @@ class Forwarding:
         await _send(send, answer["status"],
                     [(k.encode("latin-1"), v.encode("latin-1")) for k, v in answer["headers"]],
                     base64.b64decode(answer["body"]))
+
+    async def _relay(self, replica: Replica, scope: Scope, receive: Receive, send: Send,
+                     to: str, full: str, request: dict) -> None:
+        """An event stream of replica ``to``'s session, relayed (:mod:`.streams`): counted
+        here as a reader; the owner's answer as is if it is not a stream."""
+        state = scope["app"].state
+        stream = RelayedStream(full, to, state.settings.events_queue,
+                               state.metrics.events_dropped)
+        try:
+            state.events.open_relayed(stream)
+        except TooManyReadersError as exc:
+            body = json.dumps(error_body(exc.kind, exc.detail)).encode()
+            await _send(send, exc.status, [(b"content-type", b"application/json"),
+                                           (b"content-length", str(len(body)).encode())], body)
+            return
+        try:
+            async with stream.listening(replica.z, replica.replica_id) as key:
+                answer = await self._ask(replica.z, to, json.dumps({**request, "stream": key}))
+                if answer is None:
+                    await _retry_later(send, f"the owner of session {full!r}, replica {to}, "
+                                             "did not answer: retry in 1 s")
+                    return
+                replica.metrics.cluster_forwarded.inc()
+                headers = [(k.encode("latin-1"), v.encode("latin-1"))
+                           for k, v in answer["headers"]]
+                if not answer.get("stream"):
+                    await _send(send, answer["status"], headers,
+                                base64.b64decode(answer["body"]))
+                    return
+                await send({"type": "http.response.start", "status": answer["status"],
+                            "headers": headers})
+                await stream.relay(send, receive, lambda: not replica.isolated and
+                                   to in replica.membership.view.members)
+        finally:
+            state.events.close_relayed(stream)
 
     @staticmethod
     async def _ask(z: zenoh.Session, to: str, payload: str) -> dict | None:
@@ -258,6 +311,8 @@ class Answering:
         self.replica = replica
         self._queryable = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._sender = Sender()  # the puts of the event streams relayed from here
+        self._streams: set[OwnerStream] = set()
 
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -268,6 +323,9 @@ class Answering:
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None
+        for stream in self._streams:
+            stream.stop.set()
+        self._sender.close()
 
     def _on_query(self, query: zenoh.Query) -> None:
         """Zenoh thread: hand the query to the loop; the reply is sent from there."""
@@ -277,7 +335,13 @@ class Answering:
     async def _answer(self, query: zenoh.Query) -> None:
         try:
             req = json.loads(query.payload.to_bytes())
-            status, headers, body = await self._run(req)
+            if req.get("stream") is not None:
+                answer = await self._stream(query, req)
+                if answer is None:
+                    return  # streamed: replied when it started
+                status, headers, body = answer
+            else:
+                status, headers, body = await self._run(req)
             out = {"status": status, "headers": headers,
                    "body": base64.b64encode(body).decode()}
         except Exception as exc:  # a malformed query: answered, never a crash
@@ -291,16 +355,41 @@ class Answering:
         query.reply(query.key_expr, json.dumps(out))
         del query  # its end (the "final" message) goes when the last reference does
 
-    async def _run(self, req: dict) -> tuple[int, list[list[str]], bytes]:
+    async def _stream(self, query: zenoh.Query, req: dict
+                      ) -> tuple[int, list[list[str]], bytes] | None:
+        """A request whose answer may be an event stream for the relay's stream key
+        (:mod:`.streams`): None once a stream ended (the query was replied at its start),
+        the answer otherwise."""
+        key = check_stream_key(req["stream"], req["from"])
+        owner = OwnerStream(self.replica.z, key, self._sender)
+
+        def started(status: int, headers: list[list[str]]) -> None:
+            with contextlib.suppress(Exception):  # the relay gave up waiting: its token goes
+                query.reply(query.key_expr, json.dumps(
+                    {"status": status, "headers": headers, "body": "", "stream": True}))
+                query.drop()  # the querier's get ends now, not when the stream does
+
+        self._streams.add(owner)
+        try:
+            return await owner.run(self.app, self._scope(req), base64.b64decode(req["body"]),
+                                   started)
+        finally:
+            self._streams.discard(owner)
+
+    @staticmethod
+    def _scope(req: dict) -> Scope:
         headers = [(k.encode("latin-1").lower(), v.encode("latin-1"))
                    for k, v in req["headers"]]
         headers.append((FORWARDED, req["from"].encode("latin-1")))
         client = tuple(req["client"]) if req.get("client") else None
-        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
-                 "method": req["method"], "scheme": "http", "path": req["path"],
-                 "raw_path": req["path"].encode(), "root_path": "",
-                 "query_string": req["query"].encode("latin-1"), "headers": headers,
-                 "client": client, "server": ("127.0.0.1", 0)}
+        return {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+                "method": req["method"], "scheme": "http", "path": req["path"],
+                "raw_path": req["path"].encode(), "root_path": "",
+                "query_string": req["query"].encode("latin-1"), "headers": headers,
+                "client": client, "server": ("127.0.0.1", 0)}
+
+    async def _run(self, req: dict) -> tuple[int, list[list[str]], bytes]:
+        scope = self._scope(req)
         body = base64.b64decode(req["body"])
         sent = False
         status, out_headers, chunks = 500, [], []
