@@ -4,7 +4,8 @@ wire format parsed here, independently of the service's code, into a queue of ev
 A raw socket, not an HTTP library, so a test controls the connection: ``close()`` shuts it
 down at once (the server sees the client go away), ``SSEReader(..., read=False)`` connects,
 reads the headers and then never reads again (a stalled client), and ``rcvbuf`` keeps the
-kernel's receive buffer small so a stalled client's window fills quickly.
+kernel's receive buffer small so a stalled client's window fills quickly; ``headers`` are
+sent with the request (an ``Authorization``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ class SSEReader:
     """``GET url``; ``status`` and ``headers`` once they arrived, events on ``events``,
     ``ended`` set once the server closed the stream."""
 
-    def __init__(self, url: str, read: bool = True, rcvbuf: int | None = None):
+    def __init__(self, url: str, read: bool = True, rcvbuf: int | None = None,
+                 headers: dict[str, str] | None = None):
         parts = urlsplit(url)
         self.url = url
         self.events: queue.Queue[Event] = queue.Queue()
@@ -45,8 +47,9 @@ class SSEReader:
         self.sock.settimeout(30.0)
         self.sock.connect((parts.hostname, parts.port))
         path = parts.path + (f"?{parts.query}" if parts.query else "")
+        extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
         self.sock.sendall(f"GET {path} HTTP/1.1\r\nHost: {parts.netloc}\r\n"
-                          "Accept: text/event-stream\r\n\r\n".encode())
+                          f"Accept: text/event-stream\r\n{extra}\r\n".encode())
         self._buf = b""
         self._read_headers()
         self.sock.settimeout(None)
