@@ -5,8 +5,12 @@
   a view with an epoch; it answers :class:`service.placement.Placement` for the core.
 - :mod:`.router`: ``python -m service.router``, a Zenoh router the replicas and plants
   connect to in client mode.
+- :mod:`.replica`: a replica's join, owner tokens, handoff and failover (through the Redis
+  store); :mod:`.claim`: its id claimed in Redis.
+- :mod:`.forwarding`: HTTP for another replica's session answered by its owner;
+  :mod:`.streams`: its event streams relayed.
 
-This package may import Zenoh, :mod:`service.placement` and the standard library; the core
-(sessions, batching, backends, filters) never imports it: it sees only the placement
-protocol. Forwarding and handoff, still to come, belong here too (docs/cluster.md).
+This package may import Zenoh, :mod:`service.placement` and the standard library, and the
+core's modules each submodule names; the core (sessions, batching, backends, filters) never
+imports it: it sees only the placement protocol (docs/cluster.md).
 """
