@@ -43,7 +43,7 @@ import httpx
 import numpy as np
 import zenoh
 
-from benchmarks.harness import ROOT, free_port, start_service, wait_for
+from benchmarks.harness import ROOT, emit, free_port, start_service, wait_for
 from service.cluster.membership import client_config
 from service.cluster.ownership import owner
 
@@ -315,10 +315,7 @@ def main(argv: list[str] | None = None) -> dict:
         redis_proc.terminate()
         redis_proc.wait(10)
     report["machine"]["loadavg_after"] = os.getloadavg()
-    text = json.dumps(report, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    emit(report, a.json)
     return report
 
 

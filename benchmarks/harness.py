@@ -3,6 +3,7 @@ subprocess that is up when returned, and stopped gracefully (its lifespan shutdo
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -16,6 +17,15 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def emit(report: dict, path: str | Path | None) -> None:
+    """Print a benchmark's JSON report, and write it to ``path`` too if given."""
+    text = json.dumps(report, indent=2)
+    print(text)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text + "\n")
 
 
 def free_port() -> int:

@@ -29,7 +29,6 @@ per sample, not in what the load generator left it.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -40,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.harness import ROOT, Uvicorn, start_service
+from benchmarks.harness import ROOT, Uvicorn, emit, start_service
 
 
 def bootstrap_median(values: list[float], seed: int = 0, n: int = 10000) -> list[float]:
@@ -190,11 +189,7 @@ def main(argv: list[str] | None = None) -> dict:
                           service_env(a.backend, a.model, a.microbatch_ms, a.threads),
                           control=a.control)}
     out["machine"]["loadavg_after"] = os.getloadavg()
-    text = json.dumps(out, indent=2)
-    print(text)
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(text + "\n")
+    emit(out, a.json)
     return out
 
 

@@ -53,7 +53,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from benchmarks.harness import ROOT, pinned, start_service, start_uvicorn, wait_for
+from benchmarks.harness import ROOT, emit, pinned, start_service, start_uvicorn, wait_for
 from benchmarks.keys import cost_of_keys
 from clients.subscribe import peer_config
 
@@ -388,11 +388,7 @@ def main(argv: list[str] | None = None) -> dict:
             server.stop()
         out["backends"][label] = res
     out["machine"]["loadavg_after"] = os.getloadavg()
-    text = json.dumps(out, indent=2)
-    print(text)
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(text + "\n")
+    emit(out, a.json)
     return out
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
-import json
 import logging
 import os
 import platform
@@ -42,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.harness import ROOT, free_port, start_service, wait_for
+from benchmarks.harness import ROOT, emit, free_port, start_service, wait_for
 from clients.opcua.bridge import Bridge
 from clients.opcua.mapfile import load
 
@@ -171,10 +170,7 @@ def main() -> None:
               "backend": a.backend, "via": a.via, "seconds": a.seconds, "warmup_s": a.warmup,
               "machine": machine, **result,
               "every_tick_answered_within_period": result["answered_within_period"] == 1.0}
-    text = json.dumps(report, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    emit(report, a.json)
 
 
 if __name__ == "__main__":
