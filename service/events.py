@@ -56,6 +56,15 @@ def sse(data: str, event: str | None = None, event_id: int | None = None) -> str
     return f"{head}data: {data}\n\n"
 
 
+async def woken(wake: asyncio.Event, timeout: float) -> bool:
+    """Until ``wake`` is set (True), or False after ``timeout`` s."""
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(timeout):
+            await wake.wait()
+            return True
+    return False
+
+
 class Reader:
     """One client's stream: its bounded queue of formatted events and why it ends."""
 
@@ -89,11 +98,7 @@ class Reader:
         self._wake.clear()
         if self.queue or self.ended:
             return True
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(timeout):
-                await self._wake.wait()
-                return True
-        return False
+        return await woken(self._wake, timeout)
 
 
 class EventHub:

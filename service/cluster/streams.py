@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from service.cluster.ownership import REPLICA_ID
-from service.events import HEARTBEAT_S, sse
+from service.events import HEARTBEAT_S, sse, woken
 
 if TYPE_CHECKING:
     from prometheus_client import Counter
@@ -356,11 +356,7 @@ class RelayedStream:
         self._wake.clear()
         if self._chunks or self.ended is not None or self.finished or self.client_gone:
             return True
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(timeout):
-                await self._wake.wait()
-                return True
-        return False
+        return await woken(self._wake, timeout)
 
     def _take(self) -> bytes:
         """What is queued, as one write, with the running total of dropped events (the owner's
