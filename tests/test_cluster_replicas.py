@@ -18,6 +18,7 @@ streaming 96 seeded EKF sessions.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -290,6 +291,45 @@ def test_a_duplicate_replica_id_is_refused(cluster):
         assert cluster_status(first)["members"] == ["dup"]  # the first one is untouched
     finally:
         first.stop()
+
+
+def test_a_replica_whose_id_another_process_took_stops_itself(cluster):
+    """Frozen (SIGSTOP) past its lease and its claim, a replica comes back to find another
+    process serving under its id: it stops itself (of two with one id, the one that lost the
+    claim goes), and leaves the other's claim and service untouched."""
+    first = cluster.replica("frozen", 12)
+    twin = None
+    z = zenoh.open(client_config([cluster.endpoint]))
+    try:
+        wait_for(lambda: (c := cluster_status(first)) and c["ready"], 60, "the first to serve")
+        os.kill(first.proc.pid, signal.SIGSTOP)
+
+        def token_gone() -> bool:  # its lease (Zenoh's default, 10 s) lapsed at the router
+            return not [r for r in z.liveliness().get("evap/@replicas/frozen", timeout=2.0)
+                        if r.ok is not None]
+
+        wait_for(token_gone, 30, "the frozen replica's token to lapse")
+        twin = cluster.replica("frozen", 12)  # its claim lapsed too (5 s): this one starts
+        wait_for(lambda: (c := cluster_status(twin)) and c["ready"], 60, "the twin to serve")
+        os.kill(first.proc.pid, signal.SIGCONT)
+        first.proc.wait(30)
+        text = first.log()
+        assert "another process holds this replica id's claim now" in text, text[-3000:]
+        assert "this one stops" in text and "Traceback" not in text, text[-3000:]
+        c = cluster_status(twin)
+        assert c["ready"] and c["members"] == ["frozen"], c
+        store = RedisStore(cluster.state_url(12))
+        try:  # the first one's stop deleted no claim of the twin's
+            assert store._client.get("evap:replica:frozen") is not None
+        finally:
+            store.close()
+    finally:
+        z.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(first.proc.pid, signal.SIGCONT)
+        first.stop()
+        if twin is not None:
+            twin.stop()
 
 
 def test_two_replicas_started_at_once_with_one_id_exactly_one_starts(cluster):

@@ -9,9 +9,12 @@ died without releasing it (SIGKILL) lapses within ``CLAIM_TTL_S``, so a restart 
 id waits at most that; a live holder refreshes its claim every ``CLAIM_EVERY_S`` and the
 newcomer is refused (:class:`DuplicateReplicaError`, saying what to do). While the replica
 runs, a thread of its own (not the event loop, which may be busy for a while) refreshes the
-claim; a refresh that finds another token logs an error (the id is another process's now:
-this replica's claim lapsed, Redis was unreachable for ``CLAIM_TTL_S``). ``release`` (graceful
-stop) deletes the claim only if the token is still ours (compared in one Lua script).
+claim; a refresh that finds another token means the id is another process's now (this
+replica's claim lapsed: the process was frozen, or Redis unreachable, for ``CLAIM_TTL_S``, and
+another process started with the id meanwhile): it is logged and ``on_lost`` is called, once
+(the replica stops itself: of two processes with one id, the one that lost the claim goes).
+``release`` (graceful stop) deletes the claim only if the token is still ours (compared in one
+Lua script), so the process that lost it never deletes the other's.
 
 May import the Redis client's errors, the Redis store and :mod:`.membership`'s errors;
 the core never imports it.
@@ -23,6 +26,7 @@ import logging
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from redis.exceptions import RedisError
@@ -40,9 +44,10 @@ CLAIM_EVERY_S = 1.0  # the holder refreshes it this often
 
 class IdClaim:
     def __init__(self, store: RedisStore, replica_id: str, ttl_s: float = CLAIM_TTL_S,
-                 every_s: float = CLAIM_EVERY_S):
+                 every_s: float = CLAIM_EVERY_S, on_lost: Callable[[], None] | None = None):
         self.store, self.replica_id = store, replica_id
         self.ttl_s, self.every_s = ttl_s, every_s
+        self.on_lost = on_lost  # called once, from the refresh thread, when another holds it
         self.token = secrets.token_hex(16)
         self.held = False
         self._stop = threading.Event()
@@ -79,7 +84,7 @@ class IdClaim:
         self._thread.start()
 
     def _refresh_forever(self) -> None:
-        lost = failing = False
+        failing = False
         while not self._stop.wait(self.every_s):
             try:
                 ok = self.store.refresh_replica(self.replica_id, self.token, self.ttl_s)
@@ -90,13 +95,14 @@ class IdClaim:
                 failing = True
                 continue
             failing = False
-            if not ok and not lost:
+            if not ok:
+                self.held = False  # nothing to release (the script would refuse anyway)
                 log.error("replica %s: another process holds this replica id's claim now (ours "
-                          "lapsed): two processes may run with one EVAP_REPLICA_ID; stop one",
-                          self.replica_id)
-            elif ok and lost:
-                log.warning("replica %s: holds its id's claim again", self.replica_id)
-            lost = not ok
+                          "lapsed): two processes run with one EVAP_REPLICA_ID; %s",
+                          self.replica_id, "this one stops" if self.on_lost else "stop one")
+                if self.on_lost is not None:
+                    self.on_lost()
+                return
 
     def release(self) -> None:
         """Blocking: stop refreshing, then delete the claim if it is still ours."""

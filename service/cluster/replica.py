@@ -33,6 +33,8 @@ change of the view (and every ``RECONCILE_S``), moves sessions to where the view
 
 - **The id**: claimed in Redis (:mod:`.claim`) before anything is declared in Zenoh, so of
   two processes started at once with one id exactly one starts; released after the token.
+  A replica whose claim another process took (ours lapsed: frozen, or Redis away, for 5 s)
+  owns nothing from then on and stops itself (SIGTERM to its own process).
 
 The core never imports this module; the app wires it when ``EVAP_REPLICA_ID`` is set.
 May import Zenoh, the core's session store and bridge, the Redis store, :mod:`.membership`
@@ -44,6 +46,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
+import signal
 import time
 from typing import TYPE_CHECKING
 
@@ -118,7 +122,8 @@ class Replica:
         self.isolated = False  # the link to the router is down: this replica owns nothing
         self._transports = None
         self._rejoining: asyncio.Task | None = None
-        self.claim = IdClaim(state, self.replica_id)  # the id's claim in Redis (.claim)
+        # the id's claim in Redis (.claim); lost to another process: this one stops
+        self.claim = IdClaim(state, self.replica_id, on_lost=self._claim_lost_thread)
         self._suspect: set[str] = set()  # held here, another owner seen: superseded?
 
     # --- life cycle ---------------------------------------------------------------------
@@ -309,6 +314,22 @@ class Replica:
         if len(self._owners.get(sid, ())) < 2:
             self.two_owners.discard(sid)
         self._wake.set()
+
+    def _claim_lost_thread(self) -> None:
+        """The claim's thread: another process holds this replica's id (ours lapsed while
+        this one was frozen or cut off from Redis, and that one started meanwhile). Two
+        replicas with one id would own the same sessions; the one that lost the claim goes:
+        it owns nothing from now on and stops as on SIGTERM (its writes of sessions the other
+        took are fenced)."""
+        with contextlib.suppress(RuntimeError):  # the loop is closed: stopping already
+            self._loop.call_soon_threadsafe(self._claim_lost)
+
+    def _claim_lost(self) -> None:
+        self.isolated = True
+        self._wake.set()
+        log.error("replica %s: stopping, another process runs with this EVAP_REPLICA_ID now",
+                  self.replica_id)
+        os.kill(os.getpid(), signal.SIGTERM)  # the server's own graceful stop
 
     def _on_fenced_thread(self, sids: list[str]) -> None:
         with contextlib.suppress(RuntimeError):
