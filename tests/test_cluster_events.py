@@ -12,7 +12,8 @@ SSE clients on plain sockets (tests/sse_client.py), all on 127.0.0.1.
   one (a client beside it gets every event);
 - the owner SIGKILLed or SIGTERMed mid-stream: the relay's client gets ``event: closed`` within
   the lease and a few seconds, the stream ends, and a new stream (at any replica) works once
-  the session has moved.
+  the session has moved;
+- the relay SIGKILLed mid-stream: the owner forgets the reader it ran for it.
 """
 
 from __future__ import annotations
@@ -291,3 +292,32 @@ def test_the_owner_going_away_closes_the_relayed_stream(replicas, keys, acme, si
     for srv in servers.values():
         assert "Traceback" not in srv.log(), srv.log()[-3000:]
     np.testing.assert_equal(readers(r2), base2)
+
+
+def test_a_relay_that_dies_leaves_no_reader_at_the_owner(replicas, keys, acme):
+    """The relay SIGKILLed mid-stream: its stream key's liveliness token lapses with its Zenoh
+    session, and the owner forgets the reader it ran for it (no reader leaks)."""
+    cluster, servers = replicas
+    relay = cluster.replica("rx", 0, **cluster.extra)
+    members = {*IDS, "rx"}
+    try:
+        wait_for(lambda: settled([*servers.values(), relay], members), 60,
+                 "four replicas to agree")
+        r1 = servers["r1"]
+        sid = create(acme, r1, name_owned_by("r1", members, "ev-relay-dies"))
+        base = readers(r1)
+        stream = events(relay, sid, keys["acme"])
+        assert stream.status == 200
+        wait_for(lambda: readers(r1) == base + 1, 30, "the owner's reader for the relay")
+        post(acme, r1, sid, experiments(1, 2, seed=415), range(2))
+        assert [e.data["k"] for e in stream.take(2, timeout=30.0)] == [0, 1]
+        relay.proc.send_signal(signal.SIGKILL)
+        relay.proc.wait(30)
+        wait_for(lambda: readers(r1) == base, LEASE_S + 10.0,
+                 "the owner to forget the dead relay's reader")
+        stream.close()
+    finally:
+        relay.stop()
+    wait_for(lambda: settled(servers.values(), set(IDS)), 60, "the three replicas to agree")
+    for srv in servers.values():
+        assert "Traceback" not in srv.log(), srv.log()[-3000:]
