@@ -13,7 +13,8 @@ SSE clients on plain sockets (tests/sse_client.py), all on 127.0.0.1.
 - the owner SIGKILLed or SIGTERMed mid-stream: the relay's client gets ``event: closed`` within
   the lease and a few seconds, the stream ends, and a new stream (at any replica) works once
   the session has moved;
-- the relay SIGKILLed mid-stream: the owner forgets the reader it ran for it.
+- the relay SIGKILLed mid-stream: the owner forgets the reader it ran for it;
+- ``GET /sessions`` (forwarded too, to every replica) lists the caller's sessions cluster-wide.
 """
 
 from __future__ import annotations
@@ -321,3 +322,33 @@ def test_a_relay_that_dies_leaves_no_reader_at_the_owner(replicas, keys, acme):
     wait_for(lambda: settled(servers.values(), set(IDS)), 60, "the three replicas to agree")
     for srv in servers.values():
         assert "Traceback" not in srv.log(), srv.log()[-3000:]
+
+
+def test_the_session_list_is_the_clusters_at_every_replica(replicas, keys, acme):
+    """``GET /sessions`` at any replica: the caller's sessions on all three, sorted (each
+    replica holds only those it owns); another tenant's list has none of them."""
+    _, servers = replicas
+    made = {create(acme, servers["r1"], name_owned_by(rid, IDS, f"ev-list-{rid}"))
+            for rid in IDS}
+    with httpx.Client(timeout=30.0, headers=bearer(keys["bob"])) as bob:
+        theirs = create(bob, servers["r2"], "ev-list-bob")
+        lists = []
+        for srv in servers.values():
+            listed = acme.get(srv.url + "/sessions").json()["sessions"]
+            lists.append(listed)
+            assert made <= set(listed) and listed == sorted(listed), listed
+            assert all(s.startswith("acme.") for s in listed), listed
+            assert bob.get(srv.url + "/sessions").json()["sessions"] == [theirs]
+            r = httpx.get(srv.url + "/sessions", timeout=10)
+            assert r.status_code == 401 and r.json()["error"] == "unauthorized", r.text
+        assert lists[0] == lists[1] == lists[2]
+        # each replica's own part: the forwarded form of the request, as replicas ask it
+        own = {rid: set(acme.get(srv.url + "/sessions",
+                                 headers={"x-evap-forwarded": "test"}).json()["sessions"])
+               for rid, srv in servers.items()}
+        for rid in IDS:
+            assert {s for s in made if owner(s, set(IDS)) == rid} <= own[rid]
+        assert not (own["r1"] & own["r2"]) and not (own["r2"] & own["r3"])
+        bob.delete(f"{servers['r3'].url}/sessions/{theirs}")
+    for sid in made:
+        assert acme.delete(f"{servers['r2'].url}/sessions/{sid}").status_code == 204

@@ -19,6 +19,9 @@ prefix of ``<id>`` is known), and then:
   key on which the owner puts the event stream's chunks, which this replica relays
   (:mod:`.streams`).
 
+``GET /sessions`` asks every replica of the view the same way (this one through its own app)
+and answers the union of their lists, sorted: the caller's sessions cluster-wide.
+
 The owner checks the key again (the ``Authorization`` header travels with the request). The
 queryable answers any Zenoh participant the router lets query ``evap/@replicas/*/http``:
 give the router an access-control rule that only replicas may (docs/cluster.md).
@@ -141,11 +144,52 @@ class Forwarding:
         sid = path_session(scope) if replica is not None else None
         if sid is not None:
             await self.route(replica, sid, scope, receive, send)
-        elif replica is not None and scope["method"] == "POST" and \
-                scope["path"].rstrip("/") == "/sessions":
+        elif replica is not None and scope["path"].rstrip("/") == "/sessions" and \
+                scope["method"] == "POST":
             await self.create(replica, scope, receive, send)
+        elif replica is not None and scope["path"].rstrip("/") == "/sessions" and \
+                scope["method"] == "GET" and not any(k == FORWARDED for k, _ in scope["headers"]):
+            await self.list_all(replica, scope, receive, send)
         else:
             await self.app(scope, receive, send)
+
+    async def list_all(self, replica: Replica, scope: Scope, receive: Receive,
+                       send: Send) -> None:
+        """``GET /sessions``: the caller's sessions on every replica of the view (each asked
+        as a forwarded request, so each lists its own in the caller's scope), merged and
+        sorted; ``503`` if one does not answer (a partial list would mislead)."""
+        try:
+            authorize(scope, scope["app"].state.access, Role.reader)
+        except EvapError:  # the app answers the error, as any replica would
+            await self.app(scope, receive, send)
+            return
+        if replica.isolated or replica.answering is None:
+            await _retry_later(send, "this replica has lost its Zenoh router: retry in 1 s "
+                                     "(at another replica)")
+            return
+        request = {"method": "GET", "path": "/sessions", "query": "",
+                   "headers": [[k.decode("latin-1"), v.decode("latin-1")]
+                               for k, v in scope["headers"] if k in _KEPT_HEADERS],
+                   "client": list(scope["client"]) if scope.get("client") else None,
+                   "body": "", "from": replica.replica_id}
+        members = sorted(replica.membership.view.members)
+
+        async def ask(rid: str) -> dict | None:
+            if rid == replica.replica_id:
+                status, headers, body = await replica.answering.run(request)
+                return {"status": status, "headers": headers,
+                        "body": base64.b64encode(body).decode()}
+            return await self._ask(replica.z, rid, json.dumps(request))
+
+        ids: set[str] = set()
+        for rid, answer in zip(members, await asyncio.gather(*map(ask, members)), strict=True):
+            if answer is None or answer["status"] != 200:
+                await _retry_later(send, f"replica {rid} did not list its sessions: retry in 1 s")
+                return
+            ids.update(json.loads(base64.b64decode(answer["body"]))["sessions"])
+        body = json.dumps({"sessions": sorted(ids)}).encode()
+        await _send(send, 200, [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode())], body)
 
     async def create(self, replica: Replica, scope: Scope, receive: Receive,
                      send: Send) -> None:
@@ -341,7 +385,7 @@ class Answering:
                     return  # streamed: replied when it started
                 status, headers, body = answer
             else:
-                status, headers, body = await self._run(req)
+                status, headers, body = await self.run(req)
             out = {"status": status, "headers": headers,
                    "body": base64.b64encode(body).decode()}
         except Exception as exc:  # a malformed query: answered, never a crash
@@ -388,7 +432,8 @@ class Answering:
                 "query_string": req["query"].encode("latin-1"), "headers": headers,
                 "client": client, "server": ("127.0.0.1", 0)}
 
-    async def _run(self, req: dict) -> tuple[int, list[list[str]], bytes]:
+    async def run(self, req: dict) -> tuple[int, list[list[str]], bytes]:
+        """A forwarded request ``req`` through this replica's app: its whole answer."""
         scope = self._scope(req)
         body = base64.b64decode(req["body"])
         sent = False
