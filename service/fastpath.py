@@ -54,8 +54,9 @@ async def read_body(receive: Receive) -> bytes | None:
             return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
-async def _answer(send: Send, status: int, payload: dict,
-                  headers: dict[str, str] | None = None) -> None:
+async def send_json(send: Send, status: int, payload: dict,
+                    headers: dict[str, str] | None = None) -> None:
+    """Answer ``payload`` as compact JSON with ``status`` (and ``headers``)."""
     body = json.dumps(payload, ensure_ascii=False, allow_nan=False,
                       separators=(",", ":")).encode()
     extra = [(k.lower().encode(), v.encode()) for k, v in headers.items()] if headers else []
@@ -84,6 +85,6 @@ class SamplesFastPath:
             payload = await apply_samples(store, sid, raw, who.scope)
         except EvapError as exc:
             store.metrics.errors.labels(kind=exc.kind, transport="http").inc()
-            await _answer(send, exc.status, error_body(exc.kind, exc.detail), exc.headers)
+            await send_json(send, exc.status, error_body(exc.kind, exc.detail), exc.headers)
             return
-        await _answer(send, 200, payload)
+        await send_json(send, 200, payload)

@@ -47,7 +47,7 @@ from service.access.tenancy import namespaced
 from service.cluster.streams import OwnerStream, RelayedStream, Sender, check_stream_key
 from service.errors import EvapError, error_body
 from service.events import TooManyReadersError
-from service.fastpath import read_body
+from service.fastpath import read_body, send_json
 
 if TYPE_CHECKING:
     from starlette.types import ASGIApp, Receive, Scope, Send
@@ -99,9 +99,17 @@ async def _send(send: Send, status: int, headers: list[tuple[bytes, bytes]],
 
 
 async def _retry_later(send: Send, detail: str) -> None:
-    body = json.dumps({"error": "unavailable", "detail": detail}).encode()
-    await _send(send, 503, [(b"content-type", b"application/json"), (b"retry-after", b"1"),
-                            (b"content-length", str(len(body)).encode())], body)
+    await send_json(send, 503, error_body("unavailable", detail), {"Retry-After": "1"})
+
+
+def _request(replica: Replica, scope: Scope, body: bytes) -> dict:
+    """The forwarded form of a request (what the owner's :class:`Answering` runs)."""
+    return {"method": scope["method"], "path": scope["path"],
+            "query": scope.get("query_string", b"").decode("latin-1"),
+            "headers": [[k.decode("latin-1"), v.decode("latin-1")]
+                        for k, v in scope["headers"] if k in _KEPT_HEADERS],
+            "client": list(scope["client"]) if scope.get("client") else None,
+            "body": base64.b64encode(body).decode(), "from": replica.replica_id}
 
 
 def _replay(body: bytes) -> Receive:
@@ -142,13 +150,13 @@ class Forwarding:
         replica = getattr(scope["app"].state, "replica", None) if scope["type"] == "http" \
             else None
         sid = path_session(scope) if replica is not None else None
+        collection = replica is not None and scope["path"].rstrip("/") == "/sessions"
         if sid is not None:
             await self.route(replica, sid, scope, receive, send)
-        elif replica is not None and scope["path"].rstrip("/") == "/sessions" and \
-                scope["method"] == "POST":
+        elif collection and scope["method"] == "POST":
             await self.create(replica, scope, receive, send)
-        elif replica is not None and scope["path"].rstrip("/") == "/sessions" and \
-                scope["method"] == "GET" and not any(k == FORWARDED for k, _ in scope["headers"]):
+        elif collection and scope["method"] == "GET" and \
+                not any(k == FORWARDED for k, _ in scope["headers"]):
             await self.list_all(replica, scope, receive, send)
         else:
             await self.app(scope, receive, send)
@@ -167,29 +175,24 @@ class Forwarding:
             await _retry_later(send, "this replica has lost its Zenoh router: retry in 1 s "
                                      "(at another replica)")
             return
-        request = {"method": "GET", "path": "/sessions", "query": "",
-                   "headers": [[k.decode("latin-1"), v.decode("latin-1")]
-                               for k, v in scope["headers"] if k in _KEPT_HEADERS],
-                   "client": list(scope["client"]) if scope.get("client") else None,
-                   "body": "", "from": replica.replica_id}
+        request = {**_request(replica, scope, b""), "path": "/sessions", "query": ""}
         members = sorted(replica.membership.view.members)
 
-        async def ask(rid: str) -> dict | None:
+        async def ask(rid: str) -> tuple[int, bytes] | None:  # (status, body)
             if rid == replica.replica_id:
-                status, headers, body = await replica.answering.run(request)
-                return {"status": status, "headers": headers,
-                        "body": base64.b64encode(body).decode()}
-            return await self._ask(replica.z, rid, json.dumps(request))
+                status, _, body = await replica.answering.run(request)
+                return status, body
+            answer = await self._ask(replica.z, rid, json.dumps(request))
+            return None if answer is None else (answer["status"],
+                                                base64.b64decode(answer["body"]))
 
         ids: set[str] = set()
         for rid, answer in zip(members, await asyncio.gather(*map(ask, members)), strict=True):
-            if answer is None or answer["status"] != 200:
+            if answer is None or answer[0] != 200:
                 await _retry_later(send, f"replica {rid} did not list its sessions: retry in 1 s")
                 return
-            ids.update(json.loads(base64.b64decode(answer["body"]))["sessions"])
-        body = json.dumps({"sessions": sorted(ids)}).encode()
-        await _send(send, 200, [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode())], body)
+            ids.update(json.loads(answer[1])["sessions"])
+        await send_json(send, 200, {"sessions": sorted(ids)})
 
     async def create(self, replica: Replica, scope: Scope, receive: Receive,
                      send: Send) -> None:
@@ -250,12 +253,7 @@ class Forwarding:
         if body is None:
             return
         to = placement.owner(full)
-        request = {"method": scope["method"], "path": scope["path"],
-                   "query": scope.get("query_string", b"").decode("latin-1"),
-                   "headers": [[k.decode("latin-1"), v.decode("latin-1")]
-                               for k, v in scope["headers"] if k in _KEPT_HEADERS],
-                   "client": list(scope["client"]) if scope.get("client") else None,
-                   "body": base64.b64encode(body).decode(), "from": replica.replica_id}
+        request = _request(replica, scope, body)
         if is_event_stream(scope):
             await self._relay(replica, scope, receive, send, to, full, request)
             return
@@ -279,9 +277,7 @@ class Forwarding:
         try:
             state.events.open_relayed(stream)
         except TooManyReadersError as exc:
-            body = json.dumps(error_body(exc.kind, exc.detail)).encode()
-            await _send(send, exc.status, [(b"content-type", b"application/json"),
-                                           (b"content-length", str(len(body)).encode())], body)
+            await send_json(send, exc.status, error_body(exc.kind, exc.detail))
             return
         try:
             async with stream.listening(replica.z, replica.replica_id) as key:
