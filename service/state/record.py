@@ -217,14 +217,20 @@ def split(rec: SessionRecord) -> tuple[SessionRecord, Rows]:
     return base, Rows(layout, parts, rec.k)
 
 
+def parse_layout(session_id: str, layout: Any) -> list[tuple[str, int, int]]:
+    """A stored :attr:`Rows.layout` as ``(path, columns, rows)`` tuples; :class:`RecordError`
+    if it is not a list of such triples."""
+    try:
+        return [(str(p), int(c), int(n)) for p, c, n in layout]
+    except (TypeError, ValueError):
+        raise RecordError(f"session {session_id!r}: its row layout is malformed") from None
+
+
 def join(base: SessionRecord, layout: list, ks: np.ndarray, block: np.ndarray) -> SessionRecord:
     """``base`` with its rolling arrays back from the stored rows (``ks``: their samples,
     ascending; ``block``: the rows). :class:`RecordError` if a row it needs is missing."""
     sid = base.session_id
-    try:
-        layout = [(str(p), int(c), int(n)) for p, c, n in layout]
-    except (TypeError, ValueError):
-        raise RecordError(f"session {sid!r}: its row layout is malformed") from None
+    layout = parse_layout(sid, layout)
     known = dict(ROLLING)
     if any(known.get(p) != c or n < 0 for p, c, n in layout) or \
             block.shape[1] != sum(c for _, c, _ in layout):

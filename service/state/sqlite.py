@@ -38,7 +38,16 @@ from pathlib import Path
 
 import numpy as np
 
-from service.state.record import RecordError, SessionRecord, decode, encode, join, split
+from service.state.record import (
+    RecordError,
+    Rows,
+    SessionRecord,
+    decode,
+    encode,
+    join,
+    parse_layout,
+    split,
+)
 from service.state.store import Opened, StateFileError, paced
 
 log = logging.getLogger("evap.state")
@@ -243,11 +252,12 @@ class SQLiteStore:
     def _join(rec: SessionRecord, layout_json: str, chunks: list) -> tuple[SessionRecord, dict]:
         sid = rec.session_id
         try:
-            layout = json.loads(layout_json)
-            width = sum(int(c) for _, c, _ in layout)
-            first = {str(p): rec.k - int(n) + 1 for p, _, n in layout}
-        except (TypeError, ValueError):
+            raw = json.loads(layout_json)
+        except (TypeError, ValueError):  # not JSON
             raise RecordError(f"session {sid!r}: its row layout is malformed") from None
+        layout = parse_layout(sid, raw)
+        width = sum(c for _, c, _ in layout)
+        first = Rows(layout, [], rec.k).first_k()
         if any(len(d) != 8 * width * (hi - lo + 1) for _, lo, hi, d in chunks):
             raise RecordError(f"session {sid!r}: a chunk of its samples is truncated")
         ks = np.concatenate([np.arange(lo, hi + 1) for _, lo, hi, _ in chunks]) if chunks \
