@@ -161,7 +161,7 @@ def auth_check_us(key_file: Path, n: int = 20000) -> dict:
 
 
 def service_env(backend: str, model: str, microbatch_ms: str = "2", threads: str = "1") -> dict:
-    """The settings both services of a round share (those of ``benchmarks.load``)."""
+    """A benchmarked service's settings (``benchmarks.load``'s, and both of a round's)."""
     return dict(EVAP_MODEL=model, EVAP_DEFAULT_BACKEND=backend, EVAP_MICROBATCH_MS=microbatch_ms,
                 EVAP_THREADS=threads, EVAP_MAX_SESSIONS="512")
 

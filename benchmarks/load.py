@@ -54,7 +54,7 @@ import httpx
 import numpy as np
 
 from benchmarks.harness import ROOT, emit, pinned, start_service, start_uvicorn, wait_for
-from benchmarks.keys import cost_of_keys
+from benchmarks.keys import cost_of_keys, service_env
 from clients.subscribe import peer_config
 
 N_SESSIONS = 64
@@ -357,9 +357,8 @@ def main(argv: list[str] | None = None) -> dict:
         key = add_key(tmp / "keys.txt", "bench", Role.writer)
     for backend, kv_cache in runs:
         label = backend if kv_cache == "float32" else f"{backend}@{kv_cache}"
-        env = dict(EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND=backend,
-                   EVAP_MICROBATCH_MS=a.microbatch_ms, EVAP_THREADS=a.threads,
-                   EVAP_MAX_SESSIONS="512", EVAP_KV_CACHE=kv_cache)
+        env = {**service_env(backend, str(model), a.microbatch_ms, a.threads),
+               "EVAP_KV_CACHE": kv_cache}
         cpus = a.pin.get("service")
         res = {}
         if not a.no_http and a.keys == "both":  # fresh pairs of its own, before the rest

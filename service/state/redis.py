@@ -319,7 +319,7 @@ class RedisStore:
         holds (another replica claimed them since); their generations are forgotten, as after
         a refused write. A replica asks when it sees another owner of a session it holds,
         rather than learn it at its next write (which may come only with the next sample)."""
-        ids = [s for s in session_ids]
+        ids = list(session_ids)
         if not ids:
             return []
         stored = self._client.mget([_gen(s) for s in ids])
