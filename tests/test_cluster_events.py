@@ -29,7 +29,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from conftest import experiments, free_port, metric, wait_for
+from conftest import experiments, free_port, metric, sample_publisher, wait_for
 from sse_client import SSEReader
 from test_cluster_replicas import Cluster, settled, start_router
 from test_state_redis import REDIS, RedisServer
@@ -141,8 +141,7 @@ def test_a_stream_at_another_replica_is_the_owners_stream(replicas, keys, acme):
     post(acme, r2, sid, data, range(10))  # HTTP, forwarded to r1
     collect(10)
     with zenoh.open(client_config([cluster.endpoint])) as plant:
-        pub = plant.declare_publisher(f"evap/{sid}/samples",  # blocking, as plants publish
-                                      congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = sample_publisher(plant, f"evap/{sid}/samples")  # blocking, as plants publish
         wait_for(lambda: pub.matching_status.matching, 30, "the replicas' subscribers")
         for k in range(10, 20):
             pub.put(json.dumps({"u": data["u"][0, k].tolist(), "y": data["y"][0, k].tolist()}))
