@@ -91,6 +91,10 @@ class Outbox:
     """The bounded outbox of a plant's session, over either link: ``buffer`` ticks at most,
     counting what is waiting for an answer (``buffered``), the oldest dropped and counted."""
 
+    @property
+    def sid(self) -> str:
+        return self.plant.session
+
     def enqueue(self, p: Pending) -> None:
         self.outbox.append(p)
         self._trim()
@@ -126,10 +130,6 @@ class PlantSession(Outbox):
         self._headers = {"content-type": "application/json"}
         if self.cfg.api_key is not None:
             self._headers["authorization"] = f"Bearer {self.cfg.api_key.reveal()}"
-
-    @property
-    def sid(self) -> str:
-        return self.plant.session
 
     @property
     def buffered(self) -> int:

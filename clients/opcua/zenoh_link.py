@@ -132,10 +132,6 @@ class ZenohPlantSession(Outbox):
                       for topic in ("x_hat", "error")]
 
     @property
-    def sid(self) -> str:
-        return self.plant.session
-
-    @property
     def buffered(self) -> int:
         return len(self.outbox) + len(self._waiting)
 
