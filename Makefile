@@ -53,7 +53,7 @@ report: $(VENV)/.installed
 	$(PY) -m training.evaluate --test-set $(RUNS)/test_T2000_seed2.npz --out $(RUNS)/eval_T2000_full \
 		--backends meta_filter,meta_filter_full_window --instances 0:20 --model $(MODEL)
 	$(PY) -m training.report_kinds $(addprefix $(RUNS)/eval_,$(KINDS)) > $(RUNS)/kinds.md
-	$(PY) -m service.bench --model $(MODEL) --steps 2000 --json $(RUNS)/bench.json
+	$(PY) -m benchmarks.latency --model $(MODEL) --steps 2000 --json $(RUNS)/bench.json
 
 reference: $(VENV)/.installed
 	$(foreach k,$(KINDS),$(PY) -m training.dataset $(SET_$(k)) --out $(RUNS)/test_$(k).npz \

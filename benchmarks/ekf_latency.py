@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from service.filters.ekf import EKF, AugmentedEKF
+from filters.ekf import EKF, AugmentedEKF
 from training.simulate import sample_instances
 
 

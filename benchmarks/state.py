@@ -30,7 +30,7 @@ import httpx
 import numpy as np
 
 from benchmarks.harness import start_service, wait_for
-from service.filters.meta import DEFAULT_MODEL, MetaFilterEngine
+from filters.meta import DEFAULT_MODEL, MetaFilterEngine
 from service.state.record import SessionRecord
 from service.state.sqlite import SQLiteStore
 

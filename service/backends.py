@@ -7,12 +7,12 @@ consumer of every session's sample queue (see :mod:`service.batching`), which is
 serialises the steps of a session; the worker is the one thread the meta-filter engine (not
 thread-safe) is ever called from.
 
-- ``ekf``, ``ekf_augmented``: :class:`service.filters.ekf.EKF` / ``AugmentedEKF`` with the
+- ``ekf``, ``ekf_augmented``: :class:`filters.ekf.EKF` / ``AugmentedEKF`` with the
   session's 19 parameters (nominal by default). ``step_many`` steps them one by one.
 - ``meta_filter``: a stream of the TorchScript meta-filter engine; ``step_many`` is ONE batched
   model call for all the sessions in it. The model learns the plant in context, so it takes
   no parameters. If the model file is missing the service runs without it. Each of its
-  estimates carries ``in_support`` (:mod:`service.support`: the input within the range the
+  estimates carries ``in_support`` (:mod:`filters.support`: the input within the range the
   model was trained on).
 
 Every backend can ``snapshot`` a filter (plain data: numbers and numpy arrays, taken on the
@@ -35,7 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from service import plant
+from filters.base import Estimate
+from filters.support import InputSupport, read_input_support
+from plants import evaporator as plant
 from service.errors import (
     EvapError,
     InvalidParamsError,
@@ -43,10 +45,8 @@ from service.errors import (
     TooManySessionsError,
     UnknownBackendError,
 )
-from service.filters.base import Estimate
 from service.metrics import Metrics
 from service.settings import Settings
-from service.support import InputSupport, read_input_support
 
 log = logging.getLogger("evap.backends")
 
@@ -149,7 +149,7 @@ class Backend:
 
 
 class EKFBackend(Backend):
-    """``ekf`` / ``ekf_augmented``: one :mod:`service.filters.ekf` object per session.
+    """``ekf`` / ``ekf_augmented``: one :mod:`filters.ekf` object per session.
 
     A step is a few microseconds of compiled CasADi, far less than a hop to the worker thread
     and back (a GIL handoff), so rounds run inline on the event loop; open and close still run
@@ -159,7 +159,7 @@ class EKFBackend(Backend):
     inline = True
 
     def __init__(self, name: str, metrics: Metrics):
-        from service.filters import ekf  # CasADi import and jit compile happen once, here
+        from filters import ekf  # CasADi import and jit compile happen once, here
 
         self.name = name
         self._cls = ekf.EKF if name == "ekf" else ekf.AugmentedEKF
@@ -218,7 +218,7 @@ def model_identity(engine) -> dict:
 
 
 class MetaBackend(Backend):
-    """``meta_filter``: streams of one :class:`service.filters.meta.MetaFilterEngine`, or of
+    """``meta_filter``: streams of one :class:`filters.meta.MetaFilterEngine`, or of
     two while a model swap moves the sessions from the old engine to the new one."""
 
     name = "meta_filter"
@@ -235,7 +235,7 @@ class MetaBackend(Backend):
 
     def _engine(self, path: Path):
         """A new engine on ``path`` with its input support (any thread: a new object)."""
-        from service.filters import meta
+        from filters import meta
 
         self._capacity_error = meta.CapacityError
         engine = meta.MetaFilterEngine(path, max_streams=self._settings.max_sessions,

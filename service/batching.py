@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from filters.base import Estimate
 from service.errors import (
     EvapError,
     InternalError,
@@ -39,7 +40,6 @@ from service.errors import (
     NonFiniteEstimateError,
     ShuttingDownError,
 )
-from service.filters.base import Estimate
 
 if TYPE_CHECKING:
     from service.backends import Backend

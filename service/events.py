@@ -36,7 +36,7 @@ from service.exit_signals import chain_exit_signals
 from service.sessions import estimate_payload
 
 if TYPE_CHECKING:
-    from service.filters.base import Estimate
+    from filters.base import Estimate
     from service.metrics import Metrics
     from service.sessions import Session
     from service.settings import Settings

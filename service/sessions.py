@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from filters.base import Estimate
 from service.access.tenancy import MAX_SESSION_ID, in_scope, namespaced
 from service.backends import Backend, Backends
 from service.batching import Job, MicroBatcher, Outcome, SampleQueue
@@ -48,7 +49,6 @@ from service.errors import (
     TooManySessionsError,
     UnknownSessionError,
 )
-from service.filters.base import Estimate
 from service.metrics import Metrics
 from service.placement import LocalPlacement, Placement
 from service.settings import Settings

@@ -48,6 +48,7 @@ import pydantic_core
 import zenoh
 from pydantic import ValidationError
 
+from filters.base import Estimate
 from service.batching import Reported
 from service.errors import (
     EvapError,
@@ -56,7 +57,6 @@ from service.errors import (
     UnknownSessionError,
     validation_message,
 )
-from service.filters.base import Estimate
 from service.placement import Placement
 from service.schemas import Sample, SampleBatch
 from service.settings import Settings

@@ -45,7 +45,7 @@ import zenoh
 from service.sessions import estimate_payload
 
 if TYPE_CHECKING:
-    from service.filters.base import Estimate
+    from filters.base import Estimate
     from service.metrics import Metrics
     from service.sessions import Session
 

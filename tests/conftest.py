@@ -138,7 +138,7 @@ def reference_estimates(backend: str, params: np.ndarray | None, u: np.ndarray,
                         y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """x_hat, x_std (T, 2) of ``backend`` run directly on one experiment (no service), through
     ``training.evaluate.run_backend`` (the evaluation harness's streaming loop)."""
-    from service.filters.ekf import EKF, AugmentedEKF
+    from filters.ekf import EKF, AugmentedEKF
     from training.evaluate import run_backend
 
     cls = {"ekf": EKF, "ekf_augmented": AugmentedEKF}[backend]

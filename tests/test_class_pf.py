@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.filters.ekf import EKF, P0_DIAG
+from filters.ekf import EKF, P0_DIAG
 from training.class_pf import ClassEKFParticleFilter, ClassParticleFilter
 from training.simulate import DEFAULT_PRIOR, sample_instances
 

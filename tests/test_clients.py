@@ -13,7 +13,7 @@ import pytest
 from conftest import ROOT, experiments, reference_estimates, wait_for
 
 from clients import client as cl
-from service import plant
+from plants import evaporator as plant
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, experiments, sample_publisher, wait_for, zenoh_peer
 
-from service import plant
+from plants import evaporator as plant
 from service.sessions import RateMeter
 
 CHROMIUM = Path("/usr/bin/chromium")

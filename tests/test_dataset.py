@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from service import plant
+from plants import evaporator as plant
 from training.io import load_experiments, save_experiments
 from training.simulate import sample_instances
 

@@ -6,9 +6,9 @@ import pytest
 import torch
 from filterpy.kalman import KalmanFilter
 
-from service import plant
-from service.filters import casadi_model
-from service.filters.ekf import EKF, AugmentedEKF
+from filters import casadi_model
+from filters.ekf import EKF, AugmentedEKF
+from plants import evaporator as plant
 from training.simulate import sample_instances, sample_prbs, simulate
 
 UA2 = plant.PARAM_NAMES.index("UA2")

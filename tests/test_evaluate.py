@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.filters.ekf import EKF, AugmentedEKF
+from filters.ekf import EKF, AugmentedEKF
 from training import evaluate as ev
 from training.io import load_experiments, save_experiments
 from training.simulate import sample_instances
@@ -235,7 +235,7 @@ def test_cli_error_is_a_message_not_a_traceback(tmp_path):
 
 @pytest.fixture(scope="module")
 def meta_model(tmp_path_factory) -> Path:
-    pytest.importorskip("service.filters.meta", reason="service/filters/meta.py not there yet")
+    pytest.importorskip("filters.meta", reason="filters/meta.py not there yet")
     if ev.DEFAULT_MODEL.is_file():
         return ev.DEFAULT_MODEL
     export = pytest.importorskip("training.export", reason="no model and no exporter yet")
@@ -243,7 +243,7 @@ def meta_model(tmp_path_factory) -> Path:
 
 
 def test_meta_filter_estimates_are_the_filters_own_steps(tiny, meta_model, tmp_path):
-    from service.filters import meta
+    from filters import meta
 
     data, _, _, _, out = tiny
     m = ev.evaluate(out.parent / "s.npz", tmp_path, ["meta_filter"], model_path=meta_model,
@@ -265,7 +265,7 @@ def test_meta_filter_estimates_are_the_filters_own_steps(tiny, meta_model, tmp_p
 
 def test_meta_filter_streams_are_released(tiny, meta_model, tmp_path):
     """More instances than the engine has stream slots: each instance's stream is closed."""
-    from service.filters import meta
+    from filters import meta
 
     data, _, _, _, out = tiny
     engine = meta.load_meta_filter(meta_model, max_streams=2)

@@ -17,8 +17,8 @@ import torch
 from conftest import messages_on, metric, zenoh_peer
 from sse_client import SSEReader
 
-from service import plant
-from service.support import read_input_support
+from filters.support import read_input_support
+from plants import evaporator as plant
 
 U_S = np.array(plant.U_S)
 CUSTOM = {"u_low": [150.0, 150.0], "u_high": [250.0, 260.0]}  # wider than u_s +/- 20

@@ -10,7 +10,7 @@ import torch
 from conftest import CACHE_V1
 from tolerances import assert_float32_close
 
-from service.filters.meta import MetaFilter, MetaFilterEngine
+from filters.meta import MetaFilter, MetaFilterEngine
 from training.export import export_untrained
 from training.simulate import sample_instances
 

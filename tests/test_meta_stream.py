@@ -10,7 +10,7 @@ import torch
 from conftest import CACHE_V1
 from tolerances import assert_float32_close
 
-from service.filters.meta import (
+from filters.meta import (
     CapacityError,
     FullWindowMetaFilter,
     MetaFilter,

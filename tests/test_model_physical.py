@@ -5,7 +5,7 @@ and the links that make them so leave the class's usual range unchanged."""
 import numpy as np
 import torch
 
-from service.filters.meta import MetaFilterEngine
+from filters.meta import MetaFilterEngine
 from training.export import default_normalisation, export, set_normalisation
 from training.model import MetaFilter, ModelConfig
 from training.train import TrainConfig, losses, normalised_params, state_weights
@@ -89,7 +89,7 @@ def test_auxiliary_head_loss_is_the_mse_on_normalised_parameters():
     cfg = ModelConfig(n_layer=1, n_head=1, d_model=8, n_ctx=16, n_aux=19)
     m = MetaFilter(cfg)
     set_normalisation(m, default_normalisation())
-    from service import plant
+    from plants import evaporator as plant
 
     nominal = torch.tensor(plant.NOMINAL, dtype=torch.float64)
     draws = torch.rand(3, 19, dtype=torch.float64) * 2 - 1

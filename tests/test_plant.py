@@ -6,8 +6,8 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from service import plant
-from service.filters.casadi_model import evaporator_map
+from filters.casadi_model import evaporator_map
+from plants import evaporator as plant
 from training.simulate import sample_instances
 
 NOMINAL = np.array(plant.NOMINAL)

@@ -85,7 +85,7 @@ async def _all(url: str, data: dict, names: list[str]) -> list:
 
 
 def test_64_sessions_concurrently_nothing_lost_or_reordered(ekf_server):
-    from service import plant
+    from plants import evaporator as plant
 
     data = experiments(N_SESSIONS, T, seed=5)
     results = asyncio.run(_all(ekf_server.url, data, list(plant.PARAM_NAMES)))

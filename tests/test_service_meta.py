@@ -30,7 +30,7 @@ def meta_server(serve, model_path):
 
 def alone(model_path, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """x_hat, x_std (T, 2) of one stream stepped alone in its own engine (no service)."""
-    from service.filters.meta import MetaFilter, MetaFilterEngine
+    from filters.meta import MetaFilter, MetaFilterEngine
 
     f = MetaFilter(MetaFilterEngine(model_path, max_streams=1))
     est = [f.step(uk, yk) for uk, yk in zip(u, y, strict=True)]

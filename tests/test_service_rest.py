@@ -11,8 +11,8 @@ import httpx
 import numpy as np
 import pytest
 
-from service import plant
-from service.filters.ekf import EKF
+from filters.ekf import EKF
+from plants import evaporator as plant
 
 GOOD = [{"u": [191.713, 215.888], "y": [49.9]}, {"u": [211.7, 195.9], "y": [50.3]},
         {"u": [171.7, 235.9], "y": [49.1]}, {"u": [191.7, 235.9], "y": [48.7]}]

@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy import stats
 
-from service import plant
+from plants import evaporator as plant
 from training import simulate as sim
 
 NOMINAL = np.array(plant.NOMINAL)

@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 from conftest import ROOT, experiments
 
-from service.filters.ekf import EKF, AugmentedEKF
-from service.filters.meta import MetaFilterEngine
+from filters.ekf import EKF, AugmentedEKF
+from filters.meta import MetaFilterEngine
 from service.state.record import RecordError, SessionRecord, decode, encode
 from service.state.sqlite import LAYOUT_VERSION, SQLiteStore
 from service.state.store import StateFileError
 from training.export import export_untrained
 
-CORE = ("service.sessions", "service.batching", "service.backends", "service.filters.ekf",
-        "service.filters.meta", "service.state.snapshotter", "service.state.sqlite",
+CORE = ("service.sessions", "service.batching", "service.backends", "filters.ekf",
+        "filters.meta", "service.state.snapshotter", "service.state.sqlite",
         "service.lifecycle")
 
 

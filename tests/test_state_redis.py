@@ -22,8 +22,8 @@ import pytest
 import redis
 from conftest import experiments, free_port, metric, start_server, wait_for
 
-from service.filters.ekf import EKF, AugmentedEKF
-from service.filters.meta import MetaFilterEngine, file_digest
+from filters.ekf import EKF, AugmentedEKF
+from filters.meta import MetaFilterEngine, file_digest
 from service.state.record import SCHEMA_VERSION, SessionRecord
 from service.state.redis import RedisStore
 from service.state.sqlite import SQLiteStore

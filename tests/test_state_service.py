@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 from conftest import experiments, metric, start_server, take, wait_for, zenoh_peer
 
-from service import plant
-from service.filters.ekf import EKF, AugmentedEKF
-from service.filters.meta import MetaFilterEngine, file_digest
+from filters.ekf import EKF, AugmentedEKF
+from filters.meta import MetaFilterEngine, file_digest
+from plants import evaporator as plant
 from training.export import export_untrained
 
 BACKENDS = ("ekf", "ekf_augmented", "meta_filter")

@@ -10,7 +10,7 @@ import pytest
 import torch
 from tolerances import assert_float32_close, float32_tolerance
 
-from service.filters.meta import MetaFilterEngine
+from filters.meta import MetaFilterEngine
 from training.export import export_untrained
 from training.simulate import sample_instances
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.filters.meta import MetaFilterEngine
+from filters.meta import MetaFilterEngine
 from training.export import export_checkpoint, read_meta
 from training.model import MetaFilter, ModelConfig
 from training.train import (

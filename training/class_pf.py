@@ -19,16 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from service import plant
-from service.filters.base import Estimate
-from service.filters.ekf import as_vector
+from filters.base import Estimate
+from filters.ekf import as_vector
+from plants import evaporator as plant
 from training.simulate import DEFAULT_PRIOR, ClassPrior
 
 NOMINAL = np.array(plant.NOMINAL)
 
 
 class ClassParticleFilter:
-    """``class_pf``: a :class:`~service.filters.base.StreamingFilter` over the class prior.
+    """``class_pf``: a :class:`~filters.base.StreamingFilter` over the class prior.
 
     n_particles: N; seed: the filter's own RNG (``reset`` replays it, so a stream gives the
     same estimates every time); jitter: std of the multiplicative parameter jitter applied

@@ -27,7 +27,7 @@ import time
 import torch
 from tqdm import tqdm
 
-from service import plant
+from plants import evaporator as plant
 from training.io import save_experiments
 from training.simulate import DEFAULT_PRIOR, INPUT_KINDS, ClassPrior, sample_instances
 

@@ -3,7 +3,7 @@
     python -m training.evaluate --test-set test.npz --out results/ \
         [--model models/meta_filter.pt] [--backends meta_filter,ekf_oracle,...]
 
-Every backend is a :class:`service.filters.base.StreamingFilter`, the very object the
+Every backend is a :class:`filters.base.StreamingFilter`, the very object the
 service keeps per session, fed one sample at a time exactly as the service feeds it: for
 each instance ``reset()``, then ``est = f.step(u[k], y[k])`` for k = 0..T-1. Only the
 ``step`` call is timed (CPU time of this process by default, ``time.process_time_ns``), so
@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from service import plant
-from service.filters.base import StreamingFilter
+from filters.base import StreamingFilter
+from plants import evaporator as plant
 from training.io import load_experiments
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "meta_filter.pt"
@@ -66,14 +66,14 @@ def _needs_nominal_Ts(name: str, opt: Options) -> None:
 def _meta_engine(model_path: str):
     """Load the meta-filter engine once per path (imported lazily: the EKF-only path
     must work without it)."""
-    from service.filters.meta import load_meta_filter
+    from filters.meta import load_meta_filter
 
     return load_meta_filter(model_path)
 
 
 def _meta_filter(params: np.ndarray, opt: Options) -> StreamingFilter:
     _needs_nominal_Ts("meta_filter", opt)
-    from service.filters.meta import MetaFilter
+    from filters.meta import MetaFilter
 
     return MetaFilter(_meta_engine(str(opt.model_path)))
 
@@ -81,25 +81,25 @@ def _meta_filter(params: np.ndarray, opt: Options) -> StreamingFilter:
 def _meta_filter_full_window(params: np.ndarray, opt: Options) -> StreamingFilter:
     """The paper's deployment: the whole sliding window recomputed at every sample (slow)."""
     _needs_nominal_Ts("meta_filter_full_window", opt)
-    from service.filters.meta import FullWindowMetaFilter
+    from filters.meta import FullWindowMetaFilter
 
     return FullWindowMetaFilter(_meta_engine(str(opt.model_path)))
 
 
 def _ekf_oracle(params: np.ndarray, opt: Options) -> StreamingFilter:
-    from service.filters.ekf import EKF
+    from filters.ekf import EKF
 
     return EKF(params, Ts=opt.Ts)
 
 
 def _ekf_augmented(params: np.ndarray, opt: Options) -> StreamingFilter:
-    from service.filters.ekf import AugmentedEKF
+    from filters.ekf import AugmentedEKF
 
     return AugmentedEKF(params, Ts=opt.Ts)  # UA2 is estimated (starts at nominal), the rest given
 
 
 def _ekf_nominal(params: np.ndarray, opt: Options) -> StreamingFilter:
-    from service.filters.ekf import EKF
+    from filters.ekf import EKF
 
     return EKF(None, Ts=opt.Ts)  # nominal parameters: what a user without a model has
 

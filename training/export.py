@@ -18,13 +18,13 @@ from pathlib import Path
 
 import torch
 
-from service import plant
+from plants import evaporator as plant
 from training.model import PRESETS, MetaFilter, ModelConfig, count_parameters
 from training.simulate import DEFAULT_PRIOR, MIXTURE_SLOW_AMPLITUDE, MIXTURE_SLOW_HOLD, ClassPrior
 
 
 def window_scheme(cfg: ModelConfig) -> str:
-    """The streaming window of service.filters.meta, in words, for ``meta.json``."""
+    """The streaming window of filters.meta, in words, for ``meta.json``."""
     keep = (cfg.n_ctx - cfg.anchor) // 2
     if cfg.anchor == 0:
         return ("re-anchored KV cache: samples 0..k while k < n_ctx; when the cache is full the "

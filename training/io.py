@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service import plant
+from plants import evaporator as plant
 
 # key -> expected shape, with "N" and "T" standing for the set's sizes.
 SHAPES: dict[str, tuple] = {

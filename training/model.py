@@ -46,7 +46,7 @@ class ModelConfig:
     measured_state: int = 1  # index in x of the state that y measures (P2)
     y_skip: bool = True  # estimate the measured state as y + learned correction
     dropout: float = 0.0  # data is endless: no dropout by default
-    # Streaming window (see service.filters.meta): once a stream outgrows n_ctx, its first
+    # Streaming window (see filters.meta): once a stream outgrows n_ctx, its first
     # ``anchor`` samples stay in the window and the latest samples follow them, marked by the
     # gap embedding. The start of a stream is what pins the hidden state down (the transient
     # from x0 near x_s); a window of recent samples alone forgets it. 0 = no kept prefix.

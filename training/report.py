@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service import plant
+from plants import evaporator as plant
 
 FIGURES = ("abs_error_x1.png", "abs_error_x2.png", "boxplot.png", "cpu_time.png")
 COLORS = {"meta_filter": "tab:blue", "ekf_oracle": "tab:green", "ekf_augmented": "tab:orange",

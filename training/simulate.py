@@ -7,7 +7,7 @@ An *instance* is: 19 parameters ``nominal * (1 + 0.2 U[-1,1])``, an initial stat
 with an explicit ``torch.Generator`` and rejects (and redraws) any whose true or noiseless
 trajectory leaves the physical range ``0 < X2 <= 100``, ``P2 > 0``.
 
-Every instance is simulated with the one RK4 map of :mod:`service.plant`, batched over
+Every instance is simulated with the one RK4 map of :mod:`plants.evaporator`, batched over
 instances: the true trajectory (with ``w``) and the noiseless one (``w = 0``) are stepped
 together as one batch of ``2n``, so a call costs about the same for 32 instances as for
 a thousand (the cost is Python per-op overhead, not arithmetic).
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from service import plant
+from plants import evaporator as plant
 
 # Input kinds (SPEC 1.4). Every kind is piecewise constant in u_s +/- band except ``sines``,
 # which is smooth: it is kept out of the training mixture, to judge the model on an input

@@ -47,7 +47,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from service import plant
+from plants import evaporator as plant
 from training.export import export, load_checkpoint, set_normalisation, training_summary
 from training.model import PRESETS, MetaFilter, ModelConfig
 from training.simulate import INPUT_KINDS, ClassPrior, sample_instances

@@ -25,7 +25,7 @@ certificates are trusted when they are in ``--trust``; a refused one is saved un
 ``rejected/`` beside it, and the log says which file to move to trust it. ``--user`` with
 ``--password-env`` or ``--password-file`` requires that user (compared in constant time).
 
-Imports the training simulator, service.plant (the class's constants) and asyncua.
+Imports the training simulator, plants.evaporator (the class's constants) and asyncua.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ from asyncua.crypto.validator import CertificateValidator, CertificateValidatorO
 from asyncua.server.user_managers import UserManager
 
 from clients.opcua.certs import der, describe, thumbprint
-from service import plant as cls
+from plants import evaporator as cls
 from training.simulate import DEFAULT_PRIOR, INPUT_KINDS, sample_inputs, sample_instances, simulate
 
 log = logging.getLogger("evap.opcua.plant_server")

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service import plant
+from plants import evaporator as plant
 
 BAND = 20.0  # SPEC 1.4: the training inputs' levels lie in u_s +/- 20 per channel
 

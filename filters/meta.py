@@ -29,7 +29,7 @@ one view. Files exported before that layout ((layer, slot, position, key|value, 
 d_head), a gather per step) still load and give the same estimates, only slower.
 The cache is float32 by default (estimates equal ``forward``); ``kv_bf16`` keeps keys and
 values in bfloat16 (half the bytes a batched step reads; estimates then differ from
-``forward``'s by that rounding, see ``service.bench``).
+``forward``'s by that rounding, see ``benchmarks.latency``).
 The engine is not thread-safe: call it from one thread.
 """
 
@@ -45,9 +45,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from service.filters.base import Estimate
+from filters.base import Estimate
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "meta_filter.pt"
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "meta_filter.pt"
 
 
 def freeze(model: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
@@ -144,7 +144,7 @@ class MetaFilterEngine:
         self.rebuild_from_prefix = self.anchor > 0 and hasattr(self.model, "extend")
         # kv_bf16: keys and values in bfloat16, half the bytes a step reads (the attention
         # reads every stream's whole window at every step: memory-bound). Estimates then
-        # differ from forward's by that rounding (measured by service.bench).
+        # differ from forward's by that rounding (measured by benchmarks.latency).
         self.kv_bf16 = kv_bf16
         with torch.inference_mode():
             self.cache = self._new_cache(0)

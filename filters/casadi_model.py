@@ -1,6 +1,6 @@
 """CasADi functions of the EKFs: the RK4 map, its Jacobian and the whole EKF step.
 
-The RK4 map is :func:`service.plant.rk4_step` evaluated on SX symbols: the equations are
+The RK4 map is :func:`plants.evaporator.rk4_step` evaluated on SX symbols: the equations are
 written once, in ``plant``, and never again here. The parameters are a Function input,
 so one compiled Function serves every instance of the class.
 
@@ -24,7 +24,7 @@ import warnings
 import casadi as ca
 import numpy as np
 
-from service import plant
+from plants import evaporator as plant
 
 # Index of UA2 in the parameter vector; the augmented EKF carries it as its third state.
 UA2_INDEX = plant.PARAM_NAMES.index("UA2")

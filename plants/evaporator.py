@@ -8,7 +8,7 @@ Output ``y = P2 + v``: only the pressure is measured.
 arrays, batched torch tensors and CasADi symbols (each component broadcasts with the
 others). :func:`rk4_step` is the discrete map of SPEC 1: one classical RK4 step per
 sample under a zero-order-hold input. Both the simulator (``training``) and the filters
-(``service.filters``) use exactly these two functions, so the oracle EKF is a true oracle.
+(``filters``) use exactly these two functions, so the oracle EKF is a true oracle.
 """
 
 from __future__ import annotations

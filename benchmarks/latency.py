@@ -1,10 +1,10 @@
 """Per-step latency of every backend on one experiment, side by side in one run (SPEC 5).
 
-    python -m service.bench --model models/meta_filter.pt --steps 2000 --json bench.json
+    python -m benchmarks.latency --model models/meta_filter.pt --steps 2000 --json bench.json
 
 Backends: the paper's deployment (``meta_filter_full_window``: the whole sliding window
 recomputed at every sample), the service's streaming path (``meta_filter``: KV cache,
-rebuilt whenever it fills, see ``service.filters.meta``), and the EKFs (oracle, augmented,
+rebuilt whenever it fills, see ``filters.meta``), and the EKFs (oracle, augmented,
 nominal). Each step call is timed alone with ``perf_counter_ns``; torch runs on one thread.
 
 Then the batched streaming step (``batched_step``): B = 1, 16, 64 and 256 long streams
@@ -44,9 +44,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service import plant
-from service.filters.ekf import EKF, AugmentedEKF
-from service.filters.meta import DEFAULT_MODEL, FullWindowMetaFilter, MetaFilter, load_meta_filter
+from filters.ekf import EKF, AugmentedEKF
+from filters.meta import DEFAULT_MODEL, FullWindowMetaFilter, MetaFilter, load_meta_filter
+from plants import evaporator as plant
 
 BATCH_SIZES = (1, 16, 64, 256)
 
@@ -269,7 +269,7 @@ def summary(ms: np.ndarray) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(prog="python -m service.bench", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.latency", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=str(DEFAULT_MODEL), help="TorchScript meta-filter")
     ap.add_argument("--steps", type=int, default=2000, help="samples streamed per backend")

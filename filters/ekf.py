@@ -23,9 +23,9 @@ import casadi as ca
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from service import plant
-from service.filters import casadi_model
-from service.filters.base import Estimate
+from filters import casadi_model
+from filters.base import Estimate
+from plants import evaporator as plant
 
 ENGINES = ("casadi", "filterpy")
 P0_DIAG = (0.1, 0.1)  # initial covariance of (X2, P2)
