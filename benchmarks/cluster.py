@@ -44,8 +44,8 @@ import numpy as np
 import zenoh
 
 from benchmarks.harness import ROOT, emit, free_port, start_service, wait_for
-from service.cluster.membership import client_config
 from service.cluster.ownership import owner
+from service.zenoh.config import client_config
 
 REDIS = shutil.which("redis-server") or "/usr/bin/redis-server"
 U_S, Y_S = [191.713, 215.888], [50.5]

@@ -55,7 +55,7 @@ import numpy as np
 
 from benchmarks.harness import ROOT, emit, pinned, start_service, start_uvicorn, wait_for
 from benchmarks.keys import cost_of_keys, service_env
-from clients.subscribe import peer_config
+from service.zenoh.config import client_config
 
 N_SESSIONS = 64
 U_S, Y_S = (191.713, 215.888), 49.743
@@ -278,7 +278,7 @@ def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window:
     import zenoh
 
     bodies = [json.dumps(b) for b in sample_bodies(512, seed=2)]
-    with zenoh.open(peer_config([endpoint])) as z:
+    with zenoh.open(client_config([endpoint], mode="peer")) as z:
         _subscriber_known(z, url, bodies)
         windowed = zenoh_run(z, url, backend, per_session, window, bodies)
         bursts = [zenoh_run(z, url, backend, per_session, None, bodies)

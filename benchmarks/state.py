@@ -31,7 +31,7 @@ import numpy as np
 
 from benchmarks.harness import start_service, wait_for
 from filters.meta import DEFAULT_MODEL, MetaFilterEngine
-from service.state.record import SessionRecord
+from service.core.record import SessionRecord
 from service.state.sqlite import SQLiteStore
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from service.schemas import Sample
+from service.wire.schemas import Sample
 
 app = FastAPI()
 

@@ -100,11 +100,13 @@ def via_zenoh(c: EvapClient, connect: list[str], sid: str, data: dict, rate: flo
               config_file: str | None = None) -> None:
     import zenoh
 
-    from clients.subscribe import peer_config
+    from clients.subscribe import zenoh_login
+    from service.zenoh.config import client_config, from_file
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     T = len(data["u"])
-    with zenoh.open(peer_config(connect, mode=mode, config_file=config_file)) as session:
+    conf = client_config(connect, mode=mode, base=from_file(config_file), **zenoh_login())
+    with zenoh.open(conf) as session:
         # Subscribers for evap/<sid>/x_hat, evap/<sid>/error and the probe session's (one
         # per topic: a service's access control grants x_hat and error, not evap/<sid>/*).
         subs = [session.declare_subscriber(

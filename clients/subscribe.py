@@ -24,30 +24,21 @@ import sys
 
 import zenoh
 
+from service.zenoh.config import client_config, from_file
 
-def peer_config(connect: list[str], multicast: bool = False, mode: str = "peer",
-                user: str | None = None, password: str | None = None,
-                config_file: str | None = None) -> zenoh.Config:
-    """A peer (or client) that connects to ``connect`` only: no listening socket, no
-    multicast; with ``user`` and ``password`` (default ``$EVAP_ZENOH_USER`` and
-    ``$EVAP_ZENOH_PASSWORD``) it authenticates (Zenoh usrpwd); ``config_file`` is the base."""
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
-    user = user if user is not None else os.environ.get("EVAP_ZENOH_USER")
-    password = password if password is not None else os.environ.get("EVAP_ZENOH_PASSWORD")
-    if user:
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password or ""))
-    return conf
+
+def zenoh_login() -> dict[str, str | None]:
+    """The Zenoh credentials of ``$EVAP_ZENOH_USER`` and ``$EVAP_ZENOH_PASSWORD`` (never the
+    command line), as :func:`service.zenoh.config.client_config` takes them."""
+    return {"user": os.environ.get("EVAP_ZENOH_USER"),
+            "password": os.environ.get("EVAP_ZENOH_PASSWORD")}
 
 
 def main(connect: list[str], keys: list[str], count: int | None, mode: str = "peer",
          config_file: str | None = None) -> None:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    with zenoh.open(peer_config(connect, mode=mode, config_file=config_file)) as session:
+    conf = client_config(connect, mode=mode, base=from_file(config_file), **zenoh_login())
+    with zenoh.open(conf) as session:
         # The callback only queues (never blocks, never calls Zenoh); the main thread prints.
         subs = [session.declare_subscriber(
             k, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))) for k in keys]

@@ -29,23 +29,23 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from service.access import Access, KeysFileError
-from service.backends import Backends, ModelRejectedError
 from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
 from service.cluster.replica import start_replica
-from service.events import EventHub
-from service.fastpath import SamplesFastPath
-from service.http_errors import install_handlers
+from service.core.backends import Backends, ModelRejectedError
+from service.core.metrics import Metrics
+from service.core.sessions import SessionStore
+from service.http.errors import install_handlers
+from service.http.fastpath import SamplesFastPath
+from service.http.routes import admin, dashboard, events, health, sessions
+from service.http.routes.deps import ReaderDep
+from service.http.sse import EventHub
 from service.lifecycle import Lifecycle
-from service.metrics import Metrics
-from service.routers import admin, dashboard, events, health, sessions
-from service.routers.deps import ReaderDep
-from service.sessions import SessionStore
 from service.settings import Settings, otel_from_env
 from service.state.snapshotter import Snapshotter
 from service.state.store import StateFileError, open_store
 from service.zenoh.access import UsersFileError, read_users
-from service.zenoh_bridge import ZenohBridge
+from service.zenoh.bridge import ZenohBridge
 
 log = logging.getLogger("evap.app")
 
@@ -217,7 +217,7 @@ def _keys_optional(document: dict) -> dict:
 def _install_docs(app: FastAPI) -> None:
     """``/openapi.json``, ``/docs`` and ``/redoc``: FastAPI's, behind a reader's access (a key,
     or the dashboard's cookie in a browser); the document with the request bodies' schemas
-    among its components (:func:`service.routers.sessions.body_schemas`)."""
+    among its components (:func:`service.http.routes.sessions.body_schemas`)."""
     made = app.openapi
 
     def document() -> dict:

@@ -24,12 +24,12 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from service.exit_signals import chain_exit_signals
+from service.core.exit_signals import chain_exit_signals
 
 if TYPE_CHECKING:
-    from service.sessions import SessionStore
+    from service.core.sessions import SessionStore
     from service.settings import Settings
-    from service.zenoh_bridge import ZenohBridge
+    from service.zenoh.bridge import ZenohBridge
 
 log = logging.getLogger("evap.lifecycle")
 

@@ -1,6 +1,6 @@
 """``python -m service.router``: the Zenoh router of a multi-replica deployment (SPEC 9).
 
-A thin entry: the arguments here, the logic in :mod:`service.cluster.router`.
+A thin entry: the arguments here, the logic in :mod:`service.cluster.zenoh_router`.
 """
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ import logging
 import sys
 from pathlib import Path
 
-from service.cluster.router import RouterError, router_config, run
+from service.cluster.zenoh_router import run
+from service.zenoh.config import RouterError, router_config
 
 DESCRIPTION = """\
 Run a Zenoh router (zenoh-python in router mode) for replicas of the service and for plants.

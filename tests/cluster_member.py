@@ -25,9 +25,9 @@ from service.cluster.membership import (  # noqa: E402
     ClusterError,
     Membership,
     View,
-    client_config,
     open_client,
 )
+from service.zenoh.config import client_config  # noqa: E402
 
 
 def emit(obj: dict) -> None:
@@ -38,7 +38,7 @@ async def main(args: argparse.Namespace) -> int:
     connect = [e for e in args.connect.split(",") if e]
     base = zenoh.Config.from_file(args.config) if args.config else None
     try:
-        session = open_client(client_config(connect, base), connect)
+        session = open_client(client_config(connect, base=base), connect)
     except ClusterError as exc:
         emit({"error": str(exc)})
         return 2

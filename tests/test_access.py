@@ -29,8 +29,8 @@ from fastapi.routing import APIRoute, iter_route_contexts
 from service.access import Access, KeySet, KeysFileError, Role, authenticate
 from service.access.keyfile import add_key, digest
 from service.app import app as served_app
-from service.errors import UnauthorizedError
-from service.routers.deps import AUTH_DEPENDENCIES, OPEN_PATHS
+from service.core.errors import UnauthorizedError
+from service.http.routes.deps import AUTH_DEPENDENCIES, OPEN_PATHS
 
 GOOD = {"u": [191.713, 215.888], "y": [49.9]}
 N_PER_TENANT = 100

@@ -35,8 +35,8 @@ from test_cluster_replicas import Cluster, settled, start_router
 from test_state_redis import REDIS, RedisServer
 
 from service.access.keyfile import Role, add_key
-from service.cluster.membership import client_config
 from service.cluster.ownership import owner
+from service.zenoh.config import client_config
 
 pytestmark = pytest.mark.skipif(not Path(REDIS).exists(),
                                 reason="needs Debian's redis-server (.ci/run installs it)")

@@ -203,7 +203,7 @@ def test_the_router_stamps_samples_alike_for_every_subscriber(cluster):
     """A new owner can tell which samples its predecessor applied by the router's stamps."""
     import zenoh
 
-    from service.cluster.membership import client_config
+    from service.zenoh.config import client_config
 
     got: dict[str, list[tuple[str, str]]] = {"a": [], "b": []}
     replicas = [zenoh.open(client_config([cluster.endpoint])) for _ in got]
@@ -244,7 +244,7 @@ def test_a_stalled_subscriber_loses_only_samples_put_with_drop(cluster, congesti
     with block, the publisher waits and the subscriber gets every one."""
     import zenoh
 
-    from service.cluster.membership import client_config
+    from service.zenoh.config import client_config
 
     n, stall_at, stall_s = 50000, 100, 3.0  # 10 MB: more than the buffers on the way hold
     got, stalled = [], threading.Event()

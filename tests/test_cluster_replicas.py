@@ -46,9 +46,9 @@ from conftest import (
 )
 from test_state_redis import REDIS, RedisServer
 
-from service.cluster.membership import client_config
 from service.cluster.ownership import owner
 from service.state.redis import RedisStore
+from service.zenoh.config import client_config
 
 pytestmark = pytest.mark.skipif(not Path(REDIS).exists(),
                                 reason="needs Debian's redis-server (.ci/run installs it)")

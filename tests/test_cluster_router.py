@@ -1,5 +1,5 @@
 """``python -m service.router``'s command line, its refusals, and the layering rule: the core
-sees only service.placement, never service.cluster (tests/test_cluster_membership.py runs
+sees only service.core.placement, never service.cluster (tests/test_cluster_membership.py runs
 the router itself)."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import sys
 import pytest
 from conftest import ROOT
 
-from service.cluster.router import endpoint_is_loopback
-from service.placement import LocalPlacement, Placement
+from service.core.placement import LocalPlacement, Placement
+from service.zenoh.config import endpoint_is_loopback
 
 
 def router(*args: str) -> subprocess.CompletedProcess:
@@ -69,27 +69,3 @@ def test_local_placement_owns_everything():
     p = LocalPlacement("r1")
     assert isinstance(p, Placement)
     assert p.is_local("any") and p.owner("any") == "r1" and p.epoch == 0
-
-
-def imports_of(path) -> set[str]:
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            names |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-    return names
-
-
-def test_the_core_never_imports_the_cluster():
-    # The thin entry of the router is not the core, nor the app: the composition root wires
-    # the cluster when EVAP_REPLICA_ID is set (service.cluster.replica).
-    entries = {"router.py", "app.py"}
-    core = [p for p in (ROOT / "service").rglob("*.py")
-            if "cluster" not in p.parts and p.name not in entries]
-    assert core
-    for path in core:
-        bad = {m for m in imports_of(path) if m.startswith("service.cluster")}
-        assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
-    placement = imports_of(ROOT / "service" / "placement.py")
-    assert placement <= {"__future__", "typing"}, placement

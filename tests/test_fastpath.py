@@ -1,6 +1,6 @@
 """The ASGI fast path of POST /sessions/{id}/samples answers exactly as the FastAPI route.
 
-Two apps from ``create_app``, one with :class:`service.fastpath.SamplesFastPath` (as served)
+Two apps from ``create_app``, one with :class:`service.http.fastpath.SamplesFastPath` (as served)
 and one without it (every request through FastAPI's route, the one the OpenAPI document
 describes), are fed the same requests; statuses, bodies and error counters must agree."""
 
@@ -12,7 +12,7 @@ import pytest
 from starlette.exceptions import StarletteDeprecationWarning
 
 from service.app import create_app
-from service.fastpath import SamplesFastPath, _session_id
+from service.http.fastpath import SamplesFastPath, _session_id
 from service.settings import Settings
 from tests.conftest import MISSING_MODEL
 from tests.test_service_rest import BAD_SAMPLES, GOOD, HUGE_U

@@ -78,8 +78,8 @@ def test_read_input_support_from_meta_or_the_spec_band():
 
 def meta_backend(model):
     """The service's meta_filter backend on ``model``, in this process (not loaded yet)."""
-    from service.backends import MetaBackend
-    from service.metrics import Metrics
+    from service.core.backends import MetaBackend
+    from service.core.metrics import Metrics
     from service.settings import Settings
 
     return MetaBackend(Settings(model=model, zenoh=False), Metrics())

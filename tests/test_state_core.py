@@ -14,12 +14,12 @@ from conftest import ROOT, experiments
 
 from filters.ekf import EKF, AugmentedEKF
 from filters.meta import MetaFilterEngine
-from service.state.record import RecordError, SessionRecord, decode, encode
+from service.core.record import RecordError, SessionRecord, decode, encode
 from service.state.sqlite import LAYOUT_VERSION, SQLiteStore
 from service.state.store import StateFileError
 from training.export import export_untrained
 
-CORE = ("service.sessions", "service.batching", "service.backends", "filters.ekf",
+CORE = ("service.core.sessions", "service.core.batching", "service.core.backends", "filters.ekf",
         "filters.meta", "service.state.snapshotter", "service.state.sqlite",
         "service.lifecycle")
 

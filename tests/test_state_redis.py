@@ -24,7 +24,7 @@ from conftest import experiments, free_port, metric, start_server, wait_for
 
 from filters.ekf import EKF, AugmentedEKF
 from filters.meta import MetaFilterEngine, file_digest
-from service.state.record import SCHEMA_VERSION, SessionRecord
+from service.core.record import SCHEMA_VERSION, SessionRecord
 from service.state.redis import RedisStore
 from service.state.sqlite import SQLiteStore
 from service.state.store import StateFileError, open_store

@@ -14,7 +14,7 @@ import zenoh
 from conftest import experiments, messages_on, reference_estimates, wait_for, zenoh_config
 
 from service.settings import Settings
-from service.zenoh_bridge import build_config
+from service.zenoh.config import service_config
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +91,9 @@ def test_samples_in_estimates_out_in_order(peer, zserver):
 
 MALFORMED = [
     ("not JSON", b'{"u": [191.7, 215.9], "y": [49', "malformed_json"),
-    ("NaN literal", b'{"u": [NaN, 215.9], "y": [49.7]}', "malformed_json"),
-    ("Infinity literal", b'{"u": [191.7, 215.9], "y": [Infinity]}', "malformed_json"),
+    # parsed as REST parses them (one parser): a non-finite number is an invalid field
+    ("NaN literal", b'{"u": [NaN, 215.9], "y": [49.7]}', "invalid_input"),
+    ("Infinity literal", b'{"u": [191.7, 215.9], "y": [Infinity]}', "invalid_input"),
     ("wrong length", b'{"u": [191.7], "y": [49.7]}', "invalid_input"),
     ("string number", b'{"u": ["191.7", 215.9], "y": [49.7]}', "invalid_input"),
     ("missing y", b'{"u": [191.7, 215.9]}', "invalid_input"),
@@ -160,7 +161,7 @@ def test_config_keeps_loopback_and_multicast_off(tmp_path, monkeypatch):
     for k in ("EVAP_ZENOH_LISTEN", "EVAP_ZENOH_CONNECT", "EVAP_ZENOH_MULTICAST",
               "EVAP_ZENOH_CONFIG", "EVAP_ZENOH_MODE"):
         monkeypatch.delenv(k, raising=False)
-    conf = build_config(Settings())
+    conf = service_config(Settings())
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("connect/endpoints")) == []
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
@@ -172,7 +173,7 @@ def test_config_keeps_loopback_and_multicast_off(tmp_path, monkeypatch):
     monkeypatch.setenv("EVAP_ZENOH_CONFIG", str(path))
     monkeypatch.setenv("EVAP_ZENOH_CONNECT", "tcp/127.0.0.1:7001, tcp/127.0.0.1:7002")
     monkeypatch.setenv("EVAP_ZENOH_MODE", "client")
-    conf = build_config(Settings())
+    conf = service_config(Settings())
     assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7001",

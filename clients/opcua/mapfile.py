@@ -48,7 +48,7 @@ from urllib.parse import urlparse
 from asyncua import ua
 
 BACKENDS = ("meta_filter", "ekf", "ekf_augmented")
-SESSION_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")  # the service's pattern (service.schemas)
+SESSION_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")  # the service's pattern (service.wire.schemas)
 
 
 class MapError(ValueError):

@@ -49,7 +49,7 @@ from clients.opcua.service_link import (
     SessionCounters,
     answer_from,
 )
-from clients.subscribe import peer_config
+from service.zenoh.config import client_config, from_file
 
 log = logging.getLogger("evap.opcua.zenoh")
 
@@ -59,15 +59,11 @@ class ZenohService:
     def __init__(self, cfg: BridgeConfig):
         self.cfg = cfg
         password = cfg.zenoh_password.reveal() if cfg.zenoh_password else None
-        self._conf = peer_config([cfg.service], mode=cfg.zenoh_mode, user=cfg.zenoh_user or "",
-                                 password=password or "",
-                                 config_file=str(cfg.zenoh_config) if cfg.zenoh_config
-                                 else None)
-        # Once open, a lost link is connected again by Zenoh itself, on the bridge's backoff.
-        self._conf.insert_json5("connect/exit_on_failure", "false")
-        self._conf.insert_json5("connect/retry", json.dumps({
-            "period_init_ms": int(1000 * cfg.reconnect_min_s),
-            "period_max_ms": int(1000 * cfg.reconnect_max_s), "period_increase_factor": 2}))
+        self._conf = client_config([cfg.service], mode=cfg.zenoh_mode, user=cfg.zenoh_user,
+                                   password=password, base=from_file(cfg.zenoh_config),
+                                   # once open, a lost link is connected again by Zenoh
+                                   # itself, on the bridge's backoff
+                                   retry_s=(cfg.reconnect_min_s, cfg.reconnect_max_s))
         self.session: zenoh.Session | None = None
         self.ready = asyncio.Event()
 

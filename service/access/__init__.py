@@ -5,9 +5,9 @@
 - :mod:`.authenticate`: ``authenticate(scope, access)``, the one function that every HTTP
   request runs (the routes' dependencies and the sample fast path), and ``authorize``.
 - :mod:`.cookie`: the dashboard's signed, read-only login cookie.
-- :mod:`.tenancy`: session ids ``<tenant>.<name>``; the store's lookup scopes.
 
-Plain Python: imports :mod:`service.errors` and nothing of the web layer, so the store and
+Plain Python: imports :mod:`service.core.errors` and :mod:`service.core.tenancy` (session
+ids ``<tenant>.<name>``) and nothing of the web layer, so the store and
 the Zenoh side may use it. ``python -m service.keys`` is the command line.
 """
 

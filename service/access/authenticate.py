@@ -11,8 +11,8 @@ ASGI fast path and the FastAPI dependencies run the same code. The rules (SPEC 7
   existed); any other address gets 401 saying to configure keys, unless
   ``EVAP_ALLOW_ANONYMOUS=1``.
 
-Every refusal is an :class:`~service.errors.UnauthorizedError` (401, ``WWW-Authenticate:
-Bearer``) or :class:`~service.errors.ForbiddenError` (403): an empty, malformed, huge or
+Every refusal is an :class:`~service.core.errors.UnauthorizedError` (401, ``WWW-Authenticate:
+Bearer``) or :class:`~service.core.errors.ForbiddenError` (403): an empty, malformed, huge or
 repeated header is a 401 like an unknown key, never a 500, and no detail echoes the key.
 """
 
@@ -27,7 +27,7 @@ from pathlib import Path
 from service.access.cookie import COOKIE_NAME, CookieSigner
 from service.access.keyfile import MAX_KEY_LEN, KeyEntry, KeySet, KeysFileError, Role
 from service.access.principal import ANONYMOUS, Principal
-from service.errors import ForbiddenError, UnauthorizedError
+from service.core.errors import ForbiddenError, UnauthorizedError
 
 log = logging.getLogger("evap.access")
 

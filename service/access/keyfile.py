@@ -7,7 +7,7 @@ entry is compared, with :func:`hmac.compare_digest`). A malformed file is a
 :class:`KeysFileError` naming the file and line. :func:`add_key`, :func:`revoke` and
 :func:`entries` are what ``python -m service.keys`` does.
 
-Imports nothing of the service but :mod:`service.access.tenancy`.
+Imports nothing of the service but :mod:`service.core.tenancy`.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.access.tenancy import TENANT_RE
+from service.core.tenancy import TENANT_RE
 
 KEY_PREFIX = "evap_"
 KEY_BYTES = 32  # 256 bits of randomness

@@ -2,7 +2,7 @@
 
 - :mod:`.ownership`: which replica owns a session (rendezvous hashing; pure functions).
 - :mod:`.membership`: the live replicas (Zenoh liveliness tokens ``evap/@replicas/<id>``),
-  a view with an epoch; it answers :class:`service.placement.Placement` for the core.
+  a view with an epoch; it answers :class:`service.core.placement.Placement` for the core.
 - :mod:`.router`: ``python -m service.router``, a Zenoh router the replicas and plants
   connect to in client mode.
 - :mod:`.replica`: a replica's join, owner tokens, handoff and failover (through the Redis
@@ -10,7 +10,7 @@
 - :mod:`.forwarding`: HTTP for another replica's session answered by its owner;
   :mod:`.streams`: its event streams relayed.
 
-This package may import Zenoh, :mod:`service.placement` and the standard library, and the
+This package may import Zenoh, :mod:`service.core.placement` and the standard library, and the
 core's modules each submodule names; the core (sessions, batching, backends, filters) never
 imports it: it sees only the placement protocol (docs/cluster.md).
 """

@@ -43,11 +43,11 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from service.access import Role, authorize
-from service.access.tenancy import namespaced
+from service.core.tenancy import namespaced
 from service.cluster.streams import OwnerStream, RelayedStream, Sender, check_stream_key
-from service.errors import EvapError, error_body
-from service.events import TooManyReadersError
-from service.fastpath import read_body, send_json
+from service.core.errors import EvapError, error_body
+from service.http.asgi import read_body, send_json
+from service.http.sse import TooManyReadersError
 
 if TYPE_CHECKING:
     from starlette.types import ASGIApp, Receive, Scope, Send

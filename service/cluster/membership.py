@@ -5,7 +5,7 @@ Each replica declares the liveliness token ``evap/@replicas/<id>`` and watches
 token when its replica closes its session (SIGTERM: at once), when the link drops (SIGKILL:
 the kernel closes the socket) or when the replica's lease lapses (it froze). The set of
 live ids is the :class:`View`; its ``epoch`` grows by one on every change.
-:class:`Membership` answers :class:`service.placement.Placement` from the view: a session's
+:class:`Membership` answers :class:`service.core.placement.Placement` from the view: a session's
 owner is the rendezvous winner among the live replicas (:mod:`.ownership`).
 
 Start (:meth:`Membership.start`), in this order, so that no change is missed and none is
@@ -42,7 +42,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
-import json
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -88,17 +87,6 @@ def token_key(replica_id: str) -> str:
 def sync_key(replica_id: str) -> str:
     """The queryable a replica answers so that the others count it in (module docstring)."""
     return f"{REPLICAS_PREFIX}{replica_id}/sync"
-
-
-def client_config(connect: list[str], base: zenoh.Config | None = None) -> zenoh.Config:
-    """A client config for a replica: ``base`` (if any), then client mode, the router's
-    ``connect`` endpoints, no listen endpoints, multicast scouting off."""
-    conf = base or zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
 
 
 def open_client(conf: zenoh.Config, connect: list[str]) -> zenoh.Session:

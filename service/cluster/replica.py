@@ -58,12 +58,12 @@ from service.cluster.membership import Membership, View
 from service.cluster.ownership import REPLICA_ID
 
 if TYPE_CHECKING:
-    from service.metrics import Metrics
-    from service.sessions import Session, SessionStore
+    from service.core.metrics import Metrics
+    from service.core.sessions import Session, SessionStore
     from service.settings import Settings
     from service.state.redis import RedisStore
     from service.state.snapshotter import Snapshotter
-    from service.zenoh_bridge import ZenohBridge
+    from service.zenoh.bridge import ZenohBridge
 
 log = logging.getLogger("evap.cluster")
 
@@ -496,15 +496,14 @@ async def start_replica(settings: Settings, sessions: SessionStore, bridge: Zeno
     """The app's start of a replica (``EVAP_REPLICA_ID``): the Zenoh client session (refused
     without a router), the bridge on it (foreign samples ringed from the first one), then the
     join. :class:`ClusterError` saying what to do; nothing stays open after one."""
-    from service.cluster.membership import ClusterError, client_config, open_client
+    from service.cluster.membership import ClusterError, open_client
     from service.state.redis import RedisStore
+    from service.zenoh.config import client_config, from_file
 
     state = snapshotter.store
     if not isinstance(state, RedisStore):
         raise ClusterError("replicas need EVAP_STATE=redis://HOST:PORT/DB")
-    base = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config \
-        else None
-    conf = client_config(settings.connect_endpoints, base)
+    conf = client_config(settings.connect_endpoints, base=from_file(settings.zenoh_config))
     session = await asyncio.to_thread(open_client, conf, settings.connect_endpoints)
     try:
         replica = Replica(settings, session, sessions, bridge, snapshotter, state, metrics)

@@ -22,7 +22,7 @@ a liveliness token:
   oldest chunks dropped, counted in ``evap_events_dropped_total`` and told in
   ``event: dropped`` (whose running total adds the owner's drops and the relay's), so a slow
   client never holds up Zenoh or the owner. It counts against ``EVAP_MAX_EVENT_READERS``
-  (:meth:`service.events.EventHub.open_relayed`) and ends on an exit signal as local streams
+  (:meth:`service.http.sse.EventHub.open_relayed`) and ends on an exit signal as local streams
   do. When the owner goes (its replica token gone from the view, for ``GONE_GRACE_S``; this
   replica isolated; a gap in the sequence; or nothing heard, not even a heartbeat, for
   ``HEARTBEAT_S + SILENCE_MARGIN_S``) it ends the stream with an ``event: closed`` saying so:
@@ -31,7 +31,7 @@ a liveliness token:
 Threads: the Zenoh callbacks (chunks, tokens) take a lock, touch a deque and hand wake-ups to
 the loop with ``call_soon_threadsafe``; they never block.
 
-May import Zenoh, :mod:`service.events` (the wire format, the heartbeat period),
+May import Zenoh, :mod:`service.http.sse` (the wire format, the heartbeat period),
 :mod:`.ownership` and the standard library.
 """
 
@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from service.cluster.ownership import REPLICA_ID
-from service.events import HEARTBEAT_S, sse, woken
+from service.http.sse import HEARTBEAT_S, sse, woken
 
 if TYPE_CHECKING:
     from prometheus_client import Counter

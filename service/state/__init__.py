@@ -1,6 +1,6 @@
 """Sessions that outlive the process (SPEC 8): the session record, the store, the snapshots.
 
-- :mod:`service.state.record`: a session's state as plain data (:class:`SessionRecord`) and
+- :mod:`service.core.record`: a session's state as plain data (:class:`SessionRecord`) and
   its encoding (a JSON header and one blob of raw array bytes: floats round-trip bit for bit).
 - :mod:`service.state.store`: the :class:`StateStore` interface every store implements, and
   ``open_store(url)`` (``EVAP_STATE``: ``sqlite:///PATH``, ``redis://HOST:PORT/DB`` or ``off``).

@@ -7,7 +7,7 @@
 - ``evap:sessions``: the set of stored session ids;
 - ``evap:sess:<sid>``: a hash, one per session: ``tenant``, ``backend``, ``k``,
   ``snapshot_at``, ``model_digest`` (absent when None), ``header`` and ``data``: the record
-  as :func:`service.state.record.encode` writes it (JSON, and the arrays' raw bytes as they
+  as :func:`service.core.record.encode` writes it (JSON, and the arrays' raw bytes as they
   are: Redis values are binary; never a pickle);
 - ``evap:gen:<sid>``: the session's generation, its fencing token. Absent reads as 0;
 - ``evap:replica:<id>``: a live replica's claim of its id (a random token, with an expiry the
@@ -52,7 +52,7 @@ from urllib.parse import urlsplit
 import redis
 from redis.exceptions import RedisError, ResponseError
 
-from service.state.record import SCHEMA_VERSION, RecordError, SessionRecord, decode, encode
+from service.core.record import SCHEMA_VERSION, RecordError, SessionRecord, decode, encode
 from service.state.store import Opened, StateFileError, paced
 
 log = logging.getLogger("evap.state")

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING
 from service.state.store import Opened, StateStore
 
 if TYPE_CHECKING:
-    from service.metrics import Metrics
-    from service.sessions import Session, SessionStore
+    from service.core.metrics import Metrics
+    from service.core.sessions import Session, SessionStore
 
 log = logging.getLogger("evap.state")
 

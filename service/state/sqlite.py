@@ -2,7 +2,7 @@
 
 Layout (``LAYOUT_VERSION``): ``meta(key, value)`` (``schema``, ``clean``, ``closed_at``);
 ``sessions(id, tenant, backend, k, snapshot_at, model_digest, header, data, rows)``, one row
-per session (:mod:`service.state.record`, without its rolling arrays; ``rows``: their layout);
+per session (:mod:`service.core.record`, without its rolling arrays; ``rows``: their layout);
 and ``row_chunks(session_id, k_lo, k_hi, data)``: the rolling arrays (the ring, the
 meta-filter's window), samples ``k_lo..k_hi`` of one session per chunk. A snapshot appends one
 chunk per session, of the samples applied since its last one, and rewrites the rest of its
@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.state.record import (
+from service.core.record import (
     RecordError,
     Rows,
     SessionRecord,

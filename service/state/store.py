@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, TypeVar
 
-from service.state.record import SessionRecord
+from service.core.record import SessionRecord
 
 T = TypeVar("T")
 PAUSE_S = 0.0001  # the state thread's pause after each record it encodes [s]

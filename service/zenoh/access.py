@@ -7,7 +7,7 @@ lines): a participant without valid credentials cannot open a session. The servi
 installs Zenoh access control (``access_control``, default *deny*) built from the users:
 
 - user ``T`` (a tenant) reaches the sessions ``T.<name>`` (key chunk ``T.$*``), user ``T.P``
-  the session ``T.P`` only: the same ids as the REST tenants' (:mod:`service.access.tenancy`);
+  the session ``T.P`` only: the same ids as the REST tenants' (:mod:`service.core.tenancy`);
 - it may put on ``evap/<its sessions>/samples`` and declare subscribers on
   ``evap/<its sessions>/x_hat`` and ``.../error``; the router forwards it only the ``x_hat``
   and ``error`` of its sessions, and the declaration of the service's ``evap/*/samples``
@@ -17,7 +17,7 @@ installs Zenoh access control (``access_control``, default *deny*) built from th
 
 Passwords stay in the users file, which Zenoh reads itself; this module reads the names
 only (and checks the lines, so a malformed file stops the start naming file and line).
-Imports :mod:`service.access.tenancy` and nothing else of the service.
+Imports :mod:`service.core.tenancy` and nothing else of the service.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from service.access.tenancy import TENANT_PATTERN
+from service.core.tenancy import TENANT_PATTERN
 
 USER_RE = re.compile(rf"({TENANT_PATTERN})(\.[A-Za-z0-9_-]{{1,32}})?")
 

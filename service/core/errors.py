@@ -9,7 +9,7 @@ typed exceptions. Every error body is ``{"error": kind, "detail": message}``
 
 The core (sessions, batching, backends, the Zenoh bridge) imports this module only; the HTTP
 side (handlers, the OpenAPI rewrite, ``responses=`` of the routes) is
-:mod:`service.http_errors`. This module imports pydantic and nothing of the service.
+:mod:`service.http.errors`. This module imports pydantic and nothing of the service.
 """
 
 from __future__ import annotations

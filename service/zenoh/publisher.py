@@ -42,12 +42,12 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from service.sessions import estimate_payload
+from service.wire.codec import x_hat_payload
 
 if TYPE_CHECKING:
     from filters.base import Estimate
-    from service.metrics import Metrics
-    from service.sessions import Session
+    from service.core.metrics import Metrics
+    from service.core.sessions import Session
 
 log = logging.getLogger("evap.zenoh")
 
@@ -83,13 +83,6 @@ LOSSES = {
     "inbox_full": "{n} sample messages were dropped on arrival and never applied: the "
                   "service's Zenoh inbox was full (EVAP_ZENOH_QUEUE)",
 }
-
-
-def x_hat_payload(sid: str, est: Estimate, backend: str, extra: dict | None = None) -> str:
-    # the one builder of the estimate's JSON, shared with /sessions/{id}/events; a replica
-    # adds its id and epoch (SPEC 9)
-    body = estimate_payload(sid, backend, est)
-    return json.dumps(body if extra is None else {**body, **extra})
 
 
 class Publications:

@@ -19,10 +19,10 @@ from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBea
 
 from service.access import Principal, Role, authorize, key_entry, require
 from service.access.cookie import COOKIE_NAME
-from service.backends import Backends
-from service.errors import ForbiddenError, UnauthorizedError
-from service.metrics import Metrics
-from service.sessions import SessionStore
+from service.core.backends import Backends
+from service.core.errors import ForbiddenError, UnauthorizedError
+from service.core.metrics import Metrics
+from service.core.sessions import SessionStore
 from service.settings import Settings
 
 # Answered without a key: the probes, and the pages and files of the dashboard (static: they

@@ -9,7 +9,7 @@
   (``evap_zenoh_dropped_total{reason}``) and a JSON ``{session_id, error, detail}`` on
   ``evap/<session_id>/error``; it never changes the session.
 
-Replicas (SPEC 9, ``EVAP_REPLICA_ID``): with a :class:`~service.placement.Placement` set, the
+Replicas (SPEC 9, ``EVAP_REPLICA_ID``): with a :class:`~service.core.placement.Placement` set, the
 Zenoh thread reads the session id off the key and, before decoding anything, keeps a sample
 of a session this replica does not own in the bounded ring of foreign samples
 (``evap_zenoh_foreign_total``) with the router's stamp; so does the loop for a session being
@@ -22,7 +22,7 @@ loaded (:meth:`ZenohBridge.replay`). Estimates then carry ``replica`` and ``epoc
 The subscriber callback runs on a Zenoh thread: it copies the key and payload into a bounded
 inbox and, once per burst, wakes the event loop with ``loop.call_soon_threadsafe``; it never
 blocks and never calls Zenoh. The loop drains the inbox in arrival order.
-Publications go through :mod:`service.zenoh_publisher`: a bounded queue, one publisher thread,
+Publications go through :mod:`service.zenoh.publisher`: a bounded queue, one publisher thread,
 a declared publisher per key with blocking congestion control, so neither the event loop nor
 a Zenoh callback ever waits on the network and no estimate is dropped silently: one that
 cannot be queued, like a sample message the inbox has no room for, is counted and reported
@@ -35,79 +35,34 @@ import asyncio
 import collections
 import contextlib
 import functools
-import json
 import logging
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-import pydantic_core
 import zenoh
-from pydantic import ValidationError
 
 from filters.base import Estimate
-from service.batching import Reported
-from service.errors import (
+from service.core.batching import Reported
+from service.core.errors import (
     EvapError,
-    InvalidInputError,
-    MalformedJSONError,
     UnknownSessionError,
-    validation_message,
 )
-from service.placement import Placement
-from service.schemas import Sample, SampleBatch
+from service.core.placement import Placement
 from service.settings import Settings
-from service.zenoh.access import acl_config, read_users
-from service.zenoh_publisher import Publications
+from service.wire.codec import parse_samples
+from service.zenoh.config import service_config
+from service.zenoh.publisher import Publications
 
 if TYPE_CHECKING:
-    from service.metrics import Metrics
-    from service.sessions import Session, SessionStore
+    from service.core.metrics import Metrics
+    from service.core.sessions import Session, SessionStore
 
 log = logging.getLogger("evap.zenoh")
 
 SAMPLES_KEY = "evap/*/samples"
 DRAIN_MAX = 1024  # messages handled per event-loop callback
-
-
-def build_config(settings: Settings) -> zenoh.Config:
-    """The Zenoh config: ``EVAP_ZENOH_CONFIG`` (if any) as the base, then mode, listen and
-    connect endpoints and multicast scouting from the settings, always (their defaults keep
-    everything on loopback, multicast off); with ``EVAP_ZENOH_USERS``, the users file as the
-    usrpwd dictionary and the access control of :mod:`service.zenoh.access` (it replaces any
-    in the base file). A malformed users file raises :class:`UsersFileError`."""
-    conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config \
-        else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
-    conf.insert_json5("listen/endpoints", json.dumps(settings.listen_endpoints))
-    conf.insert_json5("connect/endpoints", json.dumps(settings.connect_endpoints))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
-    if settings.zenoh_users is not None:
-        users = read_users(settings.zenoh_users)
-        conf.insert_json5("transport/auth/usrpwd/dictionary_file",
-                          json.dumps(str(Path(settings.zenoh_users).resolve())))
-        conf.insert_json5("access_control", json.dumps(acl_config(users)))
-    return conf
-
-
-def parse_payload(data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    """A samples payload -> ``U`` (n, 2), ``Y`` (n, 1); :class:`EvapError` saying what is wrong."""
-    try:
-        obj = pydantic_core.from_json(data, allow_inf_nan=False)
-    except ValueError:
-        raise MalformedJSONError(
-            "payload is not valid JSON (NaN and Infinity are not JSON)") from None
-    try:
-        if isinstance(obj, dict) and "samples" in obj:
-            samples = SampleBatch.model_validate(obj).samples
-        else:
-            samples = [Sample.model_validate(obj)]
-    except ValidationError as exc:
-        raise InvalidInputError(validation_message(exc.errors())) from None
-    return np.array([s.u for s in samples]), np.array([s.y for s in samples])
 
 
 Stamp = tuple[int, str]  # the router's hybrid-logical-clock time (ntp64) and its id
@@ -180,7 +135,7 @@ class ZenohBridge:
         if session is not None:
             self.session = session
         else:
-            conf = build_config(self.settings)  # the app checked the users file before
+            conf = service_config(self.settings)  # the app checked the users file before
             try:
                 self.session = await asyncio.to_thread(zenoh.open, conf)
             except Exception as exc:  # e.g. the listen port is taken: say so in /readyz
@@ -289,7 +244,7 @@ class ZenohBridge:
 
     def _apply(self, sid: str, payload: bytes, stamp: Stamp | None) -> None:
         try:
-            U, Y = parse_payload(payload)
+            U, Y, _ = parse_samples(payload)
             s = self._store.get_or_create(sid)
             # Nobody awaits a Zenoh job: a failure is reported as it happens.
             failed = functools.partial(self._failed, sid)

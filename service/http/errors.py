@@ -1,11 +1,11 @@
-"""The HTTP side of :mod:`service.errors`: the exception handlers, the routes' ``responses=``
+"""The HTTP side of :mod:`service.core.errors`: the exception handlers, the routes' ``responses=``
 and the OpenAPI rewrite, so that every error a client sees is ``{"error", "detail"}``
-(:class:`~service.errors.ErrorOut`) with its status and headers, and the document says so.
+(:class:`~service.core.errors.ErrorOut`) with its status and headers, and the document says so.
 
 Routes declare the errors they raise with :func:`error_responses`, so the OpenAPI document
 says, per status, which kinds come back and in what shape (and a 401's ``WWW-Authenticate``
 header); FastAPI's default 422 (``HTTPValidationError``, a body this service never sends) is
-replaced by that shape everywhere. Imports FastAPI and :mod:`service.errors`; the core never
+replaced by that shape everywhere. Imports FastAPI and :mod:`service.core.errors`; the core never
 imports this module.
 """
 
@@ -18,7 +18,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
-from service.errors import (
+from service.core.errors import (
     VALIDATION_ERRORS,
     ErrorOut,
     EvapError,

@@ -2,7 +2,7 @@
 
 The :class:`EventHub` is one of the session store's estimate listeners: each committed
 estimate is formatted once, as the same JSON object that is published on Zenoh
-(:func:`service.sessions.estimate_payload`), and appended to the queue of every reader of its
+(:func:`service.wire.codec.estimate_payload`), and appended to the queue of every reader of its
 session. Nothing here ever waits for a reader: a reader's queue holds at most
 ``EVAP_EVENTS_QUEUE`` events, and when it is full the oldest is dropped, counted for the reader
 (an ``event: dropped`` message with its running total precedes the next event it gets) and in
@@ -31,14 +31,14 @@ from collections import deque
 from collections.abc import AsyncIterator
 from typing import TYPE_CHECKING
 
-from service.errors import EvapError
-from service.exit_signals import chain_exit_signals
-from service.sessions import estimate_payload
+from service.core.errors import EvapError
+from service.core.exit_signals import chain_exit_signals
+from service.wire.codec import estimate_payload
 
 if TYPE_CHECKING:
     from filters.base import Estimate
-    from service.metrics import Metrics
-    from service.sessions import Session
+    from service.core.metrics import Metrics
+    from service.core.sessions import Session
     from service.settings import Settings
 
 HEARTBEAT_S = 15.0  # a comment this often keeps proxies from closing an idle stream

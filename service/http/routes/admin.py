@@ -16,10 +16,10 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.backends import ModelRejectedError, SwapInProgressError
-from service.errors import InvalidInputError, ModelNotLoadedError
-from service.http_errors import error_responses
-from service.routers.deps import WRITE_ERRORS, AdminDep
+from service.core.backends import ModelRejectedError, SwapInProgressError
+from service.core.errors import InvalidInputError, ModelNotLoadedError
+from service.http.errors import error_responses
+from service.http.routes.deps import WRITE_ERRORS, AdminDep
 
 router = APIRouter(prefix="/admin", tags=["admin"])
 

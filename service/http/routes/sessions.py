@@ -7,15 +7,11 @@ raw and parsed after the access check, so a refused request is a 401/403 whateve
 
 from __future__ import annotations
 
-import asyncio
-from typing import Annotated
-
-import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
+from pydantic import TypeAdapter, ValidationError
 
-from service.errors import (
+from service.core.errors import (
     BackloggedError,
     BatchTooLargeError,
     InternalError,
@@ -30,9 +26,11 @@ from service.errors import (
     UnknownSessionError,
     from_validation,
 )
-from service.http_errors import error_responses
-from service.routers.deps import READ_ERRORS, WRITE_ERRORS, ReaderDep, StoreDep, WriterDep
-from service.schemas import (
+from service.http.errors import error_responses
+from service.http.routes.deps import READ_ERRORS, WRITE_ERRORS, ReaderDep, StoreDep, WriterDep
+from service.http.samples import apply_samples
+from service.wire.codec import session_created, session_info
+from service.wire.schemas import (
     EstimateOut,
     EstimatesOut,
     Sample,
@@ -42,7 +40,6 @@ from service.schemas import (
     SessionList,
     SessionOut,
 )
-from service.sessions import SessionStore, estimate_dict
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -54,16 +51,6 @@ _DELETE_ERRORS = error_responses(*WRITE_ERRORS, UnknownSessionError, InvalidInpu
 _SAMPLE_ERRORS = error_responses(*WRITE_ERRORS, MalformedJSONError, InvalidInputError,
                                  NonFiniteEstimateError, UnknownSessionError, BatchTooLargeError,
                                  BackloggedError, ShuttingDownError, InternalError)
-
-
-def _which(v: object) -> str:
-    return "batch" if isinstance(v, dict) and "samples" in v else "sample"
-
-
-SamplesBody = Annotated[
-    Annotated[Sample, Tag("sample")] | Annotated[SampleBatch, Tag("batch")],
-    Discriminator(_which),
-]
 
 
 _CREATE = TypeAdapter(SessionCreate)
@@ -91,7 +78,7 @@ async def create_session(request: Request, store: StoreDep, who: WriterDep) -> J
     store.check_intake()
     s = await store.opened(store.create(body.backend, body.params, body.session_id,
                                         tenant=who.tenant))
-    return JSONResponse(s.describe(), status_code=201)
+    return JSONResponse(session_created(s), status_code=201)
 
 
 @router.get("", response_model=SessionList, responses=error_responses(*READ_ERRORS),
@@ -105,7 +92,7 @@ async def list_sessions(store: StoreDep, who: ReaderDep) -> dict:
             operation_id="get_session")
 async def get_session(session_id: str, store: StoreDep, who: ReaderDep) -> JSONResponse:
     """Session info and its last estimate ``x_hat[k|k]`` with ``x_std``."""
-    return JSONResponse(store.get(session_id, who.scope).info())
+    return JSONResponse(session_info(store.get(session_id, who.scope)))
 
 
 @router.delete("/{session_id}", status_code=204, responses=_DELETE_ERRORS,
@@ -113,9 +100,6 @@ async def get_session(session_id: str, store: StoreDep, who: ReaderDep) -> JSONR
 async def delete_session(session_id: str, store: StoreDep, who: WriterDep) -> Response:
     store.delete(session_id, who.scope)
     return Response(status_code=204)
-
-
-_SAMPLES = TypeAdapter(SamplesBody)
 
 
 def body_schemas() -> dict[str, dict]:
@@ -138,31 +122,9 @@ async def post_samples(session_id: str, request: Request, who: WriterDep) -> JSO
     """Apply ``{"u", "y"}`` -> ``{"k", "x_hat", "x_std"}``, or ``{"samples": [...]}`` ->
     ``{"estimates": [...]}``, in arrival order. A sample that fails is not applied.
 
-    Requests reach :func:`apply_samples` through :mod:`service.fastpath` (this route is what
-    the OpenAPI document describes; the answers and errors are the same either way).
+    Requests reach :func:`service.http.samples.apply_samples` through
+    :mod:`service.http.fastpath` (this route is what the OpenAPI document describes; the
+    answers and errors are the same either way).
     """
     return JSONResponse(await apply_samples(request.app.state.store, session_id,
                                             await request.body(), who.scope))
-
-
-async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
-                        scope: str | None = None) -> dict:
-    """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
-    ``scope``: the caller's (its access was checked before: a writer).
-
-    The body is parsed and validated in one pass by pydantic-core (the hot path: FastAPI's
-    own body machinery costs more than an EKF step).
-    """
-    store.check_intake()
-    try:
-        body = _SAMPLES.validate_json(raw)
-    except ValidationError as exc:
-        raise from_validation(exc.errors()) from None
-    samples = body.samples if isinstance(body, SampleBatch) else [body]
-    U = np.array([s.u for s in samples])  # (n, 2)
-    Y = np.array([s.y for s in samples])  # (n, 1)
-    job = store.submit(store.get(session_id, scope), U, Y, "http")
-    estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
-    if isinstance(body, SampleBatch):
-        return {"estimates": [estimate_dict(e) for e in estimates]}
-    return estimate_dict(estimates[0])

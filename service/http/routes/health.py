@@ -12,8 +12,8 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, Field
 
-from service.http_errors import error_responses
-from service.routers.deps import (
+from service.http.errors import error_responses
+from service.http.routes.deps import (
     READ_ERRORS,
     BackendsDep,
     MetricsDep,

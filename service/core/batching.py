@@ -15,7 +15,7 @@ the job's later samples are not applied, other jobs go on.
 
 This module owns the job type and a session's :class:`SampleQueue` (its FIFO of jobs and the
 counters ``pending`` and ``busy``: written here and nowhere else); it knows a session only as
-the :class:`Queued` protocol (what a round reads and writes of it), so :mod:`service.sessions`
+the :class:`Queued` protocol (what a round reads and writes of it), so :mod:`service.core.sessions`
 imports it and not the other way. It imports no web or Zenoh layer.
 """
 
@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from filters.base import Estimate
-from service.errors import (
+from service.core.errors import (
     EvapError,
     InternalError,
     InvalidInputError,
@@ -42,8 +42,8 @@ from service.errors import (
 )
 
 if TYPE_CHECKING:
-    from service.backends import Backend
-    from service.metrics import Metrics
+    from service.core.backends import Backend
+    from service.core.metrics import Metrics
 
 log = logging.getLogger("evap.batching")
 
@@ -110,7 +110,7 @@ class SampleQueue:
 
 
 class Queued(Protocol):
-    """A session as the batcher sees it (:class:`service.sessions.Session` is one): its
+    """A session as the batcher sees it (:class:`service.core.sessions.Session` is one): its
     queue, its filter (None until open), why it was closed."""
 
     filter: Any

@@ -13,7 +13,7 @@ ring buffer, the filter's own bounded state); the number of sessions is bounded
 (``max_sessions``) and idle sessions are evicted after ``idle_timeout_s``.
 
 Tenancy (SPEC 7) is enforced here, once, in the lookups: a lookup with a ``scope`` (a tenant)
-finds only that tenant's sessions, ids ``<tenant>.<name>`` (:mod:`service.access.tenancy`),
+finds only that tenant's sessions, ids ``<tenant>.<name>`` (:mod:`service.core.tenancy`),
 and answers any other id exactly as an unknown one; ``create`` with a tenant names the
 session in its namespace, and lookups name it the same way (``<name>`` alone is
 ``<tenant>.<name>``).
@@ -35,10 +35,10 @@ from typing import Any
 import numpy as np
 
 from filters.base import Estimate
-from service.access.tenancy import MAX_SESSION_ID, in_scope, namespaced
-from service.backends import Backend, Backends
-from service.batching import Job, MicroBatcher, Outcome, SampleQueue
-from service.errors import (
+from service.core.tenancy import MAX_SESSION_ID, in_scope, namespaced
+from service.core.backends import Backend, Backends
+from service.core.batching import Job, MicroBatcher, Outcome, SampleQueue
+from service.core.errors import (
     BackloggedError,
     BatchTooLargeError,
     EvapError,
@@ -49,10 +49,10 @@ from service.errors import (
     TooManySessionsError,
     UnknownSessionError,
 )
-from service.metrics import Metrics
-from service.placement import LocalPlacement, Placement
+from service.core.metrics import Metrics
+from service.core.placement import LocalPlacement, Placement
+from service.core.record import SessionRecord
 from service.settings import Settings
-from service.state.record import SessionRecord
 
 log = logging.getLogger("evap.sessions")
 
@@ -193,42 +193,10 @@ class Session:
             n_outside_support=self.n_outside_support, last=last, ring=self.window.array(),
             filter=self.backend.snapshot(self.filter), snapshot_at=now,
             model_digest=None if model is None else model["digest"],
-            # the owner, as service.access.tenancy reads it off the id (its first chunk)
+            # the owner, as service.core.tenancy reads it off the id (its first chunk)
             tenant=self.id.partition(".")[0] if "." in self.id else None,
             extra={**({} if self.stamp is None else {"stamp": list(self.stamp)}),
                    **({"released": True} if self.released else {})})
-
-    def describe(self) -> dict:
-        out = {"session_id": self.id, "backend": self.backend.name,
-               "params": self.backend.params_dict(self.params), "k": self.k}
-        if self.backend.n_ctx is not None:
-            out["n_ctx"] = self.backend.n_ctx
-        return out
-
-    def info(self) -> dict:
-        out = {**self.describe(), "created_at": self.created_at,
-               "last_seen_at": self.last_seen_at, "pending": self.pending,
-               "estimate": None if self.last is None else estimate_dict(self.last)}
-        support = self.backend.input_support
-        if support is not None:
-            out["input_support"] = support.as_dict()
-            out["n_outside_support"] = self.n_outside_support
-        model = self.backend.model_of(self.filter)
-        if model is not None:
-            out["model"] = model
-        if self.restored is not None:
-            out["restored_at_k"] = self.restored["at_k"]
-            out["restored"] = self.restored
-        return out
-
-    def summary(self, now: float) -> dict:
-        """One row of the dashboard's session list (``now``: ``time.monotonic()``)."""
-        out = {"session_id": self.id, "backend": self.backend.name, "k": self.k,
-               "samples_per_s": round(self.rate.rate(now), 3),
-               "estimate": None if self.last is None else estimate_dict(self.last)}
-        if self.backend.input_support is not None:
-            out["n_outside_support"] = self.n_outside_support
-        return out
 
 
 class DrainingError(ShuttingDownError):
@@ -238,20 +206,6 @@ class DrainingError(ShuttingDownError):
     def __init__(self, detail: str, retry_after_s: int):
         super().__init__(detail)
         self.headers = {"Retry-After": str(retry_after_s)}
-
-
-def estimate_dict(est: Estimate) -> dict:
-    """An estimate as the REST API answers it; ``in_support`` only where the backend says."""
-    out = {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
-    if est.in_support is not None:
-        out["in_support"] = est.in_support
-    return out
-
-
-def estimate_payload(session_id: str, backend: str, est: Estimate) -> dict:
-    """The JSON of one estimate on Zenoh (``evap/<id>/x_hat``) and on ``/sessions/{id}/events``:
-    one builder, so the two streams carry the same object."""
-    return {"session_id": session_id, **estimate_dict(est), "backend": backend}
 
 
 class SessionStore:

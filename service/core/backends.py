@@ -3,7 +3,7 @@
 Each backend owns ONE worker thread (a 1-worker executor): its filters are opened and closed
 there and, unless the backend steps ``inline`` on the event loop (the EKFs, whose steps take
 microseconds), stepped there, one round at a time. The backend's micro-batcher is the single
-consumer of every session's sample queue (see :mod:`service.batching`), which is what
+consumer of every session's sample queue (see :mod:`service.core.batching`), which is what
 serialises the steps of a session; the worker is the one thread the meta-filter engine (not
 thread-safe) is ever called from.
 
@@ -38,14 +38,14 @@ import numpy as np
 from filters.base import Estimate
 from filters.support import InputSupport, read_input_support
 from plants import evaporator as plant
-from service.errors import (
+from service.core.errors import (
     EvapError,
     InvalidParamsError,
     ModelNotLoadedError,
     TooManySessionsError,
     UnknownBackendError,
 )
-from service.metrics import Metrics
+from service.core.metrics import Metrics
 from service.settings import Settings
 
 log = logging.getLogger("evap.backends")

@@ -6,10 +6,10 @@ from fastapi import APIRouter, Request
 from starlette.background import BackgroundTask
 from starlette.responses import StreamingResponse
 
-from service.errors import InvalidInputError, UnknownSessionError
-from service.events import EventHub, TooManyReadersError
-from service.http_errors import error_responses
-from service.routers.deps import READ_ERRORS, ReaderDep, StoreDep
+from service.core.errors import InvalidInputError, UnknownSessionError
+from service.http.errors import error_responses
+from service.http.routes.deps import READ_ERRORS, ReaderDep, StoreDep
+from service.http.sse import EventHub, TooManyReadersError
 
 router = APIRouter(tags=["events"])
 

@@ -5,7 +5,7 @@ framework, not in the filter: the route's own work (parse, queue, answer) is a f
 what FastAPI and Starlette do around it (exception middleware, exit stacks, two routers'
 matching, a ``Request`` and a ``Response`` object). This middleware sits inside the app's
 outer middleware (server errors, body limits) and answers that one endpoint itself with
-:func:`service.routers.sessions.apply_samples`, the function the FastAPI route calls too, so
+:func:`service.http.samples.apply_samples`, the function the FastAPI route calls too, so
 the answers, the errors (``{"error", "detail"}`` with their status and headers, counted in
 ``evap_errors_total``) and the OpenAPI document (the FastAPI route's) are the same. Access
 is checked first, by :func:`service.access.authorize`, the function the route's dependency
@@ -15,16 +15,14 @@ the app.
 
 from __future__ import annotations
 
-import json
-
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.access import Role, authorize
-from service.errors import EvapError, error_body
-from service.routers.sessions import apply_samples
+from service.core.errors import EvapError, error_body
+from service.http.asgi import read_body, send_json
+from service.http.samples import apply_samples
 
 _PREFIX, _SUFFIX = "/sessions/", "/samples"
-_HEADERS = [(b"content-type", b"application/json")]
 
 
 def _session_id(scope: Scope) -> str | None:
@@ -40,29 +38,6 @@ def _session_id(scope: Scope) -> str | None:
         return None
     sid = path[len(_PREFIX):-len(_SUFFIX)]
     return sid if sid and "/" not in sid else None
-
-
-async def read_body(receive: Receive) -> bytes | None:
-    """The whole request body, or None if the client went away first."""
-    chunks = []
-    while True:
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            return None
-        chunks.append(message.get("body", b""))
-        if not message.get("more_body", False):
-            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
-
-
-async def send_json(send: Send, status: int, payload: dict,
-                    headers: dict[str, str] | None = None) -> None:
-    """Answer ``payload`` as compact JSON with ``status`` (and ``headers``)."""
-    body = json.dumps(payload, ensure_ascii=False, allow_nan=False,
-                      separators=(",", ":")).encode()
-    extra = [(k.lower().encode(), v.encode()) for k, v in headers.items()] if headers else []
-    await send({"type": "http.response.start", "status": status,
-                "headers": [*_HEADERS, (b"content-length", str(len(body)).encode()), *extra]})
-    await send({"type": "http.response.body", "body": body})
 
 
 class SamplesFastPath:

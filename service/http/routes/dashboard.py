@@ -27,13 +27,14 @@ from pydantic import BaseModel
 
 from service.access import authenticate, key_entry
 from service.access.cookie import COOKIE_NAME
-from service.errors import InvalidInputError, UnauthorizedError
-from service.http_errors import error_responses
-from service.routers.deps import READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
-from service.schemas import SessionId, SessionPage, SessionView
-from service.sessions import Session
+from service.core.errors import InvalidInputError, UnauthorizedError
+from service.core.sessions import Session
+from service.http.errors import error_responses
+from service.http.routes.deps import READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
+from service.wire.codec import session_info, session_summary
+from service.wire.schemas import SessionId, SessionPage, SessionView
 
-STATIC = Path(__file__).resolve().parent.parent / "static"
+STATIC = Path(__file__).resolve().parents[2] / "static"
 PAGE_MAX = 200  # sessions in one page of the list at most
 
 router = APIRouter(tags=["dashboard"])
@@ -114,7 +115,7 @@ async def session_page(store: StoreDep, who: ReaderDep,
     matched, page = store.page(offset, limit, q, who.scope)
     now = time.monotonic()
     return JSONResponse({"total": store.count(who.scope), "matched": matched, "offset": offset,
-                         "limit": limit, "sessions": [s.summary(now) for s in page]})
+                         "limit": limit, "sessions": [session_summary(s, now) for s in page]})
 
 
 @router.get("/dashboard/api/view", response_model=SessionView, operation_id="session_view",
@@ -128,7 +129,7 @@ async def session_view(store: StoreDep, who: ReaderDep, session_id: Annotated[Se
         return JSONResponse({"found": False, "session": None, "history": None,
                              "detail": f"no session {session_id!r} (it may have been deleted "
                                        "or evicted)"})
-    info = {**s.info(), **s.summary(time.monotonic())}
+    info = {**session_info(s), **session_summary(s, time.monotonic())}
     return JSONResponse({"found": True, "detail": None, "session": info,
                          "history": _history(s) if history else None})
 

@@ -1,0 +1,26 @@
+"""The use case of ``POST /sessions/{id}/samples``: a body in, the answer out.
+
+Both the FastAPI route (what the OpenAPI document describes) and the fast path
+(:mod:`service.http.fastpath`, what answers) call :func:`apply_samples`, so their answers and
+errors are the same.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from service.core.sessions import SessionStore
+from service.wire.codec import estimate_dict, parse_samples
+
+
+async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
+                        scope: str | None = None) -> dict:
+    """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
+    ``scope``: the caller's (its access was checked before: a writer)."""
+    store.check_intake()
+    U, Y, batch = parse_samples(raw)
+    job = store.submit(store.get(session_id, scope), U, Y, "http")
+    estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
+    if batch:
+        return {"estimates": [estimate_dict(e) for e in estimates]}
+    return estimate_dict(estimates[0])

@@ -1,1 +1,0 @@
-"""HTTP routers, one per resource: ``sessions`` and ``health`` (healthz, readyz, metrics)."""

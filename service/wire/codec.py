@@ -1,0 +1,106 @@
+"""The codec: samples parsed from bytes, estimates and sessions written as JSON objects.
+
+One sample parser for every way in (the REST route, the fast path, Zenoh payloads): a body
+``{"u": [...], "y": [...]}`` or ``{"samples": [...]}`` is parsed and validated in one pass
+by pydantic-core (strict, finite numbers: :mod:`service.wire.schemas`), and a bad one raises
+the core's :class:`~service.core.errors.EvapError` naming the field. One builder for each
+body that leaves the service: an estimate as REST answers it, the estimate's event (Zenoh
+``evap/<id>/x_hat`` and ``/sessions/{id}/events`` carry the same object), a session as
+created, read and listed.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import TYPE_CHECKING, Annotated
+
+import numpy as np
+from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
+
+from filters.base import Estimate
+from service.core.errors import from_validation
+from service.wire.schemas import Sample, SampleBatch
+
+if TYPE_CHECKING:
+    from service.core.sessions import Session
+
+
+def _which(v: object) -> str:
+    return "batch" if isinstance(v, dict) and "samples" in v else "sample"
+
+
+SamplesBody = Annotated[
+    Annotated[Sample, Tag("sample")] | Annotated[SampleBatch, Tag("batch")],
+    Discriminator(_which),
+]
+_SAMPLES = TypeAdapter(SamplesBody)
+
+
+def parse_samples(raw: bytes) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A samples body -> ``U`` (n, nu), ``Y`` (n, ny) and whether it was a batch; raises
+    :class:`MalformedJSONError` (not JSON) or :class:`InvalidInputError` (naming the field)."""
+    try:
+        body = _SAMPLES.validate_json(raw)
+    except ValidationError as exc:
+        raise from_validation(exc.errors()) from None
+    batch = isinstance(body, SampleBatch)
+    samples = body.samples if batch else [body]
+    return np.array([s.u for s in samples]), np.array([s.y for s in samples]), batch
+
+
+def estimate_dict(est: Estimate) -> dict:
+    """An estimate as the REST API answers it; ``in_support`` only where the backend says."""
+    out = {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
+    if est.in_support is not None:
+        out["in_support"] = est.in_support
+    return out
+
+
+def estimate_payload(session_id: str, backend: str, est: Estimate) -> dict:
+    """The JSON of one estimate on Zenoh (``evap/<id>/x_hat``) and on ``/sessions/{id}/events``:
+    one builder, so the two streams carry the same object."""
+    return {"session_id": session_id, **estimate_dict(est), "backend": backend}
+
+
+def x_hat_payload(sid: str, est: Estimate, backend: str, extra: dict | None = None) -> str:
+    """:func:`estimate_payload` as Zenoh text; a replica adds its id and epoch (SPEC 9)."""
+    body = estimate_payload(sid, backend, est)
+    return json.dumps(body if extra is None else {**body, **extra})
+
+
+def session_created(s: Session) -> dict:
+    """What ``POST /sessions`` answers: the session's id, backend, parameters and ``k``."""
+    out = {"session_id": s.id, "backend": s.backend.name,
+           "params": s.backend.params_dict(s.params), "k": s.k}
+    if s.backend.n_ctx is not None:
+        out["n_ctx"] = s.backend.n_ctx
+    return out
+
+
+def session_info(s: Session) -> dict:
+    """``GET /sessions/{id}``: the session as created, its times, queue and last estimate,
+    its input support and model (``meta_filter``), and whether it was restored."""
+    out = {**session_created(s), "created_at": s.created_at,
+           "last_seen_at": s.last_seen_at, "pending": s.pending,
+           "estimate": None if s.last is None else estimate_dict(s.last)}
+    support = s.backend.input_support
+    if support is not None:
+        out["input_support"] = support.as_dict()
+        out["n_outside_support"] = s.n_outside_support
+    model = s.backend.model_of(s.filter)
+    if model is not None:
+        out["model"] = model
+    if s.restored is not None:
+        out["restored_at_k"] = s.restored["at_k"]
+        out["restored"] = s.restored
+    return out
+
+
+def session_summary(s: Session, now: float) -> dict:
+    """One row of the dashboard's session list (``now``: ``time.monotonic()``)."""
+    out = {"session_id": s.id, "backend": s.backend.name, "k": s.k,
+           "samples_per_s": round(s.rate.rate(now), 3),
+           "estimate": None if s.last is None else estimate_dict(s.last)}
+    if s.backend.input_support is not None:
+        out["n_outside_support"] = s.n_outside_support
+    return out
