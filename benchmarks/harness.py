@@ -107,3 +107,9 @@ def start_service(log_dir: Path, cpus: set[int] | None = None, **env: str) -> Uv
     server = start_uvicorn("service.app:app", log_dir / f"{name}.log", cpus=cpus, **env)
     server.zenoh_endpoint = endpoint
     return server
+
+
+def service_env(backend: str, model: str, microbatch_ms: str = "2", threads: str = "1") -> dict:
+    """A benchmarked service's settings (``benchmarks.load``'s, and both of a round's)."""
+    return dict(EVAP_MODEL=model, EVAP_DEFAULT_BACKEND=backend, EVAP_MICROBATCH_MS=microbatch_ms,
+                EVAP_THREADS=threads, EVAP_MAX_SESSIONS="512")

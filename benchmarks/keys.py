@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.harness import ROOT, Uvicorn, emit, start_service
+from benchmarks.harness import ROOT, Uvicorn, emit, service_env, start_service
+from benchmarks.wrk import bench_http
 
 
 def bootstrap_median(values: list[float], seed: int = 0, n: int = 10000) -> list[float]:
@@ -90,7 +91,6 @@ def cost_of_keys(backend: str, rounds: int, seconds: float, wrk_threads: int, en
                  label: str = "keys") -> dict:
     """The keys series (``a``: no keys, ``b``: a keys file) and, with ``control``, the A/A
     series interleaved with it; see the module docstring."""
-    from benchmarks.load import bench_http  # the wrk leg (load imports this module)
     from service.access.keyfile import Role, add_key
 
     tmp = Path(log_dir or tempfile.mkdtemp(prefix="evap-keys-"))
@@ -158,12 +158,6 @@ def auth_check_us(key_file: Path, n: int = 20000) -> dict:
             best = min(best, (time.perf_counter() - t0) / n)
         out[mode] = best * 1e6
     return out
-
-
-def service_env(backend: str, model: str, microbatch_ms: str = "2", threads: str = "1") -> dict:
-    """A benchmarked service's settings (``benchmarks.load``'s, and both of a round's)."""
-    return dict(EVAP_MODEL=model, EVAP_DEFAULT_BACKEND=backend, EVAP_MICROBATCH_MS=microbatch_ms,
-                EVAP_THREADS=threads, EVAP_MAX_SESSIONS="512")
 
 
 def main(argv: list[str] | None = None) -> dict:

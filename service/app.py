@@ -31,7 +31,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from service.access import Access, KeysFileError
 from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
-from service.cluster.replica import start_replica
+from service.cluster.start import start_replica
 from service.core.backends import Backends, ModelRejectedError
 from service.core.metrics import Metrics
 from service.core.sessions import SessionStore
@@ -42,8 +42,8 @@ from service.http.routes.deps import ReaderDep
 from service.http.sse import EventHub
 from service.lifecycle import Lifecycle
 from service.settings import Settings, otel_from_env
+from service.state import StateFileError, open_store
 from service.state.snapshotter import Snapshotter
-from service.state.store import StateFileError, open_store
 from service.zenoh.access import UsersFileError, read_users
 from service.zenoh.bridge import ZenohBridge
 
@@ -142,10 +142,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if snapshotter is not None:
             restoring = loop.create_task(_restore(store, snapshotter, opened, metrics))
             snapshotter.start()
-        replica = None
+        cluster = None
         if s.replica_id is not None:  # SPEC 9: the join stops the start if it is refused
             try:
-                replica = await start_replica(s, store, bridge, snapshotter, metrics, app)
+                cluster = await start_replica(s, store, bridge, snapshotter, metrics, app)
             except ClusterError as exc:
                 log.error("cannot start replica %s: %s", s.replica_id, exc)
                 await snapshotter.close(clean=False)
@@ -156,7 +156,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.settings, app.state.metrics, app.state.backends = s, metrics, backends
         app.state.store, app.state.bridge, app.state.events = store, bridge, hub
         app.state.lifecycle, app.state.snapshotter = lifecycle, snapshotter
-        app.state.replica, app.state.placement = replica, store.placement
+        app.state.placement = store.placement
+        app.state.replica = None if cluster is None else cluster.replica
+        app.state.answering = None if cluster is None else cluster.answering
         try:
             yield
         finally:
@@ -166,12 +168,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if restoring is not None and not restoring.done():
                 restoring.cancel()  # the sessions not restored yet keep their records
                 await asyncio.gather(restoring, return_exceptions=True)
-            if replica is not None:  # no handoff while the final snapshot is taken
-                await replica.stop_moving(released=drained)
+            if cluster is not None:  # no handoff while the final snapshot is taken
+                await cluster.stop_moving(released=drained)
             if snapshotter is not None:
                 await snapshotter.close(clean=drained)
-            if replica is not None:  # after it: the others take the sessions from it
-                await replica.close()
+            if cluster is not None:  # after it: the others take the sessions from it
+                await cluster.close()
             hub.end_all()
             if bridge is not None:
                 await bridge.close()

@@ -4,7 +4,6 @@ the router itself)."""
 
 from __future__ import annotations
 
-import ast
 import subprocess
 import sys
 

@@ -25,9 +25,9 @@ from conftest import experiments, free_port, metric, start_server, wait_for
 from filters.ekf import EKF, AugmentedEKF
 from filters.meta import MetaFilterEngine, file_digest
 from service.core.record import SCHEMA_VERSION, SessionRecord
+from service.state import StateFileError, open_store
 from service.state.redis import RedisStore
 from service.state.sqlite import SQLiteStore
-from service.state.store import StateFileError, open_store
 from training.export import export_untrained
 
 REDIS = shutil.which("redis-server") or "/usr/bin/redis-server"

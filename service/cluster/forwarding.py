@@ -38,21 +38,19 @@ import contextlib
 import json
 import logging
 import uuid
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import zenoh
 
 from service.access import Role, authorize
-from service.core.tenancy import namespaced
 from service.cluster.streams import OwnerStream, RelayedStream, Sender, check_stream_key
 from service.core.errors import EvapError, error_body
+from service.core.tenancy import namespaced
 from service.http.asgi import read_body, send_json
 from service.http.sse import TooManyReadersError
 
 if TYPE_CHECKING:
     from starlette.types import ASGIApp, Receive, Scope, Send
-
-    from service.cluster.replica import Replica
 
 log = logging.getLogger("evap.cluster")
 
@@ -140,6 +138,32 @@ def _local_id(replica: Replica, scope: Scope) -> str:
     return uuid.uuid4().hex
 
 
+class Replica(Protocol):
+    """What forwarding needs of this process's replica (:class:`service.cluster.replica.
+    Replica` is one), and nothing more."""
+
+    replica_id: str
+    z: zenoh.Session  # its Zenoh client session, to the router
+    isolated: bool  # cut off from the router: it answers 503, forwards nothing
+
+    def members(self) -> frozenset[str]: ...  # the live replicas of its view
+
+    def is_local(self, sid: str) -> bool: ...  # this replica owns the session
+
+    def taking(self, sid: str) -> bool: ...  # it owns it and is loading it now
+
+    def holds(self, sid: str) -> bool: ...  # the session is open here
+
+    async def hold_if_known(self, sid: str) -> bool: ...  # a record of it: take it, True
+
+    def forwarded(self) -> None: ...  # count one request answered by another replica
+
+
+def _answering(scope: Scope) -> Answering | None:
+    """This replica's :class:`Answering`, which runs a request through its own app."""
+    return getattr(scope["app"].state, "answering", None)
+
+
 class Forwarding:
     """ASGI middleware (see the module docstring); inert until the app has a replica."""
 
@@ -171,16 +195,16 @@ class Forwarding:
         except EvapError:  # the app answers the error, as any replica would
             await self.app(scope, receive, send)
             return
-        if replica.isolated or replica.answering is None:
+        if replica.isolated or _answering(scope) is None:
             await _retry_later(send, "this replica has lost its Zenoh router: retry in 1 s "
                                      "(at another replica)")
             return
         request = {**_request(replica, scope, b""), "path": "/sessions", "query": ""}
-        members = sorted(replica.membership.view.members)
+        members = sorted(replica.members())
 
         async def ask(rid: str) -> tuple[int, bytes] | None:  # (status, body)
             if rid == replica.replica_id:
-                status, _, body = await replica.answering.run(request)
+                status, _, body = await _answering(scope).run(request)
                 return status, body
             answer = await self._ask(replica.z, rid, json.dumps(request))
             return None if answer is None else (answer["status"],
@@ -238,7 +262,7 @@ class Forwarding:
         placement = replica
         if placement.is_local(full):
             # Ours, not open here, but stored or held elsewhere: it is coming (a take-over).
-            if not creating and replica.sessions.find(full) is None \
+            if not creating and not replica.holds(full) \
                     and await replica.hold_if_known(full):
                 await _retry_later(send, f"session {full!r} is being taken over by this "
                                          "replica: retry in 1 s")
@@ -262,7 +286,7 @@ class Forwarding:
             await _retry_later(send, f"the owner of session {full!r}, replica {to}, did not "
                                      "answer: retry in 1 s")
             return
-        replica.metrics.cluster_forwarded.inc()
+        replica.forwarded()
         await _send(send, answer["status"],
                     [(k.encode("latin-1"), v.encode("latin-1")) for k, v in answer["headers"]],
                     base64.b64decode(answer["body"]))
@@ -286,7 +310,7 @@ class Forwarding:
                     await _retry_later(send, f"the owner of session {full!r}, replica {to}, "
                                              "did not answer: retry in 1 s")
                     return
-                replica.metrics.cluster_forwarded.inc()
+                replica.forwarded()
                 headers = [(k.encode("latin-1"), v.encode("latin-1"))
                            for k, v in answer["headers"]]
                 if not answer.get("stream"):
@@ -296,7 +320,7 @@ class Forwarding:
                 await send({"type": "http.response.start", "status": answer["status"],
                             "headers": headers})
                 await stream.relay(send, receive, lambda: not replica.isolated and
-                                   to in replica.membership.view.members)
+                                   to in replica.members())
         finally:
             state.events.close_relayed(stream)
 
@@ -346,9 +370,9 @@ class Answering:
     """The owner's side: the queryable ``evap/@replicas/<id>/http`` that runs a forwarded
     request through this replica's app."""
 
-    def __init__(self, app: ASGIApp, replica: Replica):
+    def __init__(self, app: ASGIApp, z: zenoh.Session, replica_id: str):
         self.app = app
-        self.replica = replica
+        self.z, self.replica_id = z, replica_id
         self._queryable = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sender = Sender()  # the puts of the event streams relayed from here
@@ -356,8 +380,7 @@ class Answering:
 
     def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._queryable = self.replica.z.declare_queryable(
-            http_key(self.replica.replica_id), self._on_query)
+        self._queryable = self.z.declare_queryable(http_key(self.replica_id), self._on_query)
 
     def close(self) -> None:
         if self._queryable is not None:
@@ -401,7 +424,7 @@ class Answering:
         (:mod:`.streams`): None once a stream ended (the query was replied at its start),
         the answer otherwise."""
         key = check_stream_key(req["stream"], req["from"])
-        owner = OwnerStream(self.replica.z, key, self._sender)
+        owner = OwnerStream(self.z, key, self._sender)
 
         def started(status: int, headers: list[list[str]]) -> None:
             with contextlib.suppress(Exception):  # the relay gave up waiting: its token goes

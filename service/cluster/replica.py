@@ -118,7 +118,6 @@ class Replica:
         self.ready = False  # the first reconcile after joining is done
         self.two_owners: set[str] = set()
         self._unfit: set[str] = set()  # records this replica cannot restore (left alone)
-        self.answering = None  # the queryable of forwarded HTTP requests, once started
         self.isolated = False  # the link to the router is down: this replica owns nothing
         self._transports = None
         self._rejoining: asyncio.Task | None = None
@@ -173,8 +172,6 @@ class Replica:
         """After the final snapshot: forget the generations, withdraw the owner tokens and
         then this replica's token (the others take its sessions over)."""
         await self.stop_moving()
-        if self.answering is not None:
-            self.answering.close()
         self.state.release(list(self._tokens))
         for sid in list(self._tokens):
             self._undeclare(sid)
@@ -186,6 +183,15 @@ class Replica:
             await asyncio.to_thread(self._owner_sub.undeclare)
             self._owner_sub = None
         await asyncio.to_thread(self.claim.release)  # after the token: the id is free now
+
+    def members(self) -> frozenset[str]:
+        return self.membership.view.members
+
+    def holds(self, sid: str) -> bool:
+        return self.sessions.find(sid) is not None
+
+    def forwarded(self) -> None:
+        self.metrics.cluster_forwarded.inc()
 
     async def hold_if_known(self, sid: str) -> bool:
         """A session of ours not open here: if another replica holds its owner token or the
@@ -489,36 +495,3 @@ class Replica:
                  "applied; %d still waiting for their owner; ring from stamp %s)",
                  self.replica_id, len(ready), len(released), len(crashed), replayed, waiting,
                  None if oldest is None else oldest[0])
-
-
-async def start_replica(settings: Settings, sessions: SessionStore, bridge: ZenohBridge,
-                        snapshotter: Snapshotter, metrics: Metrics, app=None) -> Replica:
-    """The app's start of a replica (``EVAP_REPLICA_ID``): the Zenoh client session (refused
-    without a router), the bridge on it (foreign samples ringed from the first one), then the
-    join. :class:`ClusterError` saying what to do; nothing stays open after one."""
-    from service.cluster.membership import ClusterError, open_client
-    from service.state.redis import RedisStore
-    from service.zenoh.config import client_config, from_file
-
-    state = snapshotter.store
-    if not isinstance(state, RedisStore):
-        raise ClusterError("replicas need EVAP_STATE=redis://HOST:PORT/DB")
-    conf = client_config(settings.connect_endpoints, base=from_file(settings.zenoh_config))
-    session = await asyncio.to_thread(open_client, conf, settings.connect_endpoints)
-    try:
-        replica = Replica(settings, session, sessions, bridge, snapshotter, state, metrics)
-    except BaseException:  # an invalid id
-        await asyncio.to_thread(session.close)
-        raise
-    await bridge.start(sessions, session=session)
-    try:
-        await replica.start()
-    except BaseException:
-        await bridge.close()
-        raise
-    if app is not None:  # HTTP forwarded by the other replicas (service.cluster.forwarding)
-        from service.cluster.forwarding import Answering
-
-        replica.answering = Answering(app, replica)
-        replica.answering.start()
-    return replica

@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from filters.base import Estimate
-from service.core.tenancy import MAX_SESSION_ID, in_scope, namespaced
 from service.core.backends import Backend, Backends
 from service.core.batching import Job, MicroBatcher, Outcome, SampleQueue
 from service.core.errors import (
@@ -52,6 +51,7 @@ from service.core.errors import (
 from service.core.metrics import Metrics
 from service.core.placement import LocalPlacement, Placement
 from service.core.record import SessionRecord
+from service.core.tenancy import MAX_SESSION_ID, in_scope, namespaced
 from service.settings import Settings
 
 log = logging.getLogger("evap.sessions")

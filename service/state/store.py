@@ -1,4 +1,4 @@
-"""The state store interface, and the one place ``EVAP_STATE`` is turned into a store.
+"""The state store interface: what every store implements (records in, records out).
 
 A store keeps one record per session and a little about the file itself (its schema version,
 whether the last process that wrote it stopped cleanly). Every method blocks: callers run
@@ -69,21 +69,3 @@ class StateStore(Protocol):
         ...
 
     def close(self) -> None: ...
-
-
-def open_store(url: str, reset: bool = False) -> StateStore | None:
-    """``EVAP_STATE`` -> a store: ``sqlite:///PATH`` (relative to the working directory;
-    ``sqlite:////abs/path`` absolute), ``redis://HOST:PORT/DB`` (shared by replicas) or
-    ``off`` (None)."""
-    if url.strip().lower() in ("off", "none", ""):
-        return None
-    if url.startswith("sqlite:///"):
-        from service.state.sqlite import SQLiteStore
-
-        return SQLiteStore(Path(url[len("sqlite:///"):]), reset=reset)
-    if url.startswith("redis://"):
-        from service.state.redis import RedisStore
-
-        return RedisStore(url, reset=reset)
-    raise StateFileError(f"EVAP_STATE={url!r}: expected sqlite:///PATH, redis://HOST:PORT/DB "
-                         "or off")
