@@ -32,9 +32,11 @@ from service.access import Access, KeysFileError
 from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
 from service.cluster.start import start_replica
-from service.core.backends import Backends, ModelRejectedError
+from service.core import restore
+from service.core.backends import Backends
 from service.core.metrics import Metrics
 from service.core.sessions import SessionStore
+from service.core.swap import ModelRejectedError
 from service.http.errors import install_handlers
 from service.http.fastpath import SamplesFastPath
 from service.http.routes import admin, dashboard, events, health, sessions
@@ -66,7 +68,7 @@ async def _open_state(s: Settings, store: SessionStore, metrics: Metrics):
             return None, None
         snapshotter = Snapshotter(state, store, metrics, s.snapshot_s)
         opened = await snapshotter.open(load=s.replica_id is None)
-        problems = store.check_records(opened.records)
+        problems = restore.check_records(store, opened.records)
         if problems:
             raise StateFileError(
                 f"state file {state.description}: {len(problems)} stored sessions cannot be "
@@ -83,7 +85,7 @@ async def _open_state(s: Settings, store: SessionStore, metrics: Metrics):
 
 async def _restore(store: SessionStore, snapshotter: Snapshotter, opened, metrics) -> None:
     t0 = time.monotonic()
-    await store.restore(opened.records, opened.clean)
+    await restore.restore(store, opened.records, opened.clean)
     snapshotter.mark_saved([s for s in store.values() if s.restored and not s.version])
     p = store.restore_progress
     metrics.restored.labels(clean=str(opened.clean).lower()).inc(p["restored"])

@@ -1,7 +1,7 @@
 """Stopping and reloading a running service: the drain on SIGTERM/SIGINT, SIGHUP.
 
 Drain (:meth:`Lifecycle.drain`), within ``EVAP_DRAIN_S``: intake stops (REST sample posts and
-session creation answer 503 with ``Retry-After``, :meth:`SessionStore.check_intake`; the Zenoh
+session creation answer 503 with ``Retry-After``, :class:`service.core.intake.Intake`; the Zenoh
 sample subscriber is undeclared and what its inbox holds is queued), everything queued is
 applied and its estimates published, then the server is told to exit; the app's shutdown
 writes the final snapshot of every session. The signal handlers are chained in front of the
@@ -62,7 +62,7 @@ class Lifecycle:
     async def _run_drain(self) -> bool:
         t0 = time.monotonic()
         budget = self.settings.drain_s
-        self.store.stop_intake(math.ceil(budget) + 1)
+        self.store.intake.close(math.ceil(budget) + 1)
         if self.bridge is not None:
             await self.bridge.stop_intake()
         applied = await self.store.quiesce(QUIESCE_SHARE * budget)

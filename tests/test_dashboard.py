@@ -21,7 +21,7 @@ import pytest
 from conftest import ROOT, experiments, sample_publisher, wait_for, zenoh_peer
 
 from plants import evaporator as plant
-from service.core.sessions import RateMeter
+from service.core.session import RateMeter
 
 CHROMIUM = Path("/usr/bin/chromium")
 LAUNCH_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

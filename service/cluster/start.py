@@ -65,7 +65,7 @@ async def start_replica(settings: Settings, sessions: SessionStore, bridge: Zeno
     except BaseException:  # an invalid id
         await asyncio.to_thread(session.close)
         raise
-    await bridge.start(sessions, session=session)
+    await bridge.start(sessions, session=session, routing=replica.routing)
     try:
         await replica.start()
     except BaseException:

@@ -1,6 +1,9 @@
 """The core: numpy samples in, estimates out, per session.
 
-- :mod:`.sessions`: the session store, every session's state owned in one place.
+- :mod:`.sessions`: the session store, every session's life owned in one place;
+  :mod:`.registry`: its lookups and tenancy; :mod:`.session`: one session's state;
+  :mod:`.restore`: sessions brought back from their records; :mod:`.intake`: the gate a
+  drain closes.
 - :mod:`.batching`: the micro-batcher that steps many sessions' samples together, in order.
 - :mod:`.backends`: a backend name and parameters -> a per-session streaming filter;
   :mod:`.swap`: the meta-filter's model swapped under load.

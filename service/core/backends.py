@@ -19,9 +19,9 @@ Every backend can ``snapshot`` a filter (plain data: numbers and numpy arrays, t
 event loop between rounds) and ``restore`` filters from such snapshots (worker thread): the
 EKFs' counter, prior state and covariance and last posterior, exactly; the meta-filter's raw
 window and window-scheme counters, never its KV cache (the model rebuilds it). The meta
-backend swaps its model under load (:meth:`MetaBackend.prepare`, ``begin_swap``,
-``migrate_some``): a session is served by one engine per sample, the old one until its
-window has been rebuilt in the new one. This module imports no web or Zenoh layer.
+backend swaps its model under load (:mod:`service.core.swap`): a session is served by one
+engine per sample, the old one until its window has been rebuilt in the new one. This module
+imports no web or Zenoh layer.
 """
 
 from __future__ import annotations
@@ -38,14 +38,15 @@ import numpy as np
 from filters.base import Estimate
 from filters.support import InputSupport, read_input_support
 from plants import evaporator as plant
+from service.core import swap
 from service.core.errors import (
-    EvapError,
     InvalidParamsError,
     ModelNotLoadedError,
     TooManySessionsError,
     UnknownBackendError,
 )
 from service.core.metrics import Metrics
+from service.core.swap import SwapInProgressError
 from service.settings import Settings
 
 log = logging.getLogger("evap.backends")
@@ -55,17 +56,6 @@ BACKEND_NAMES = ("meta_filter", "ekf", "ekf_augmented")
 # e.g. the whole validation history).
 TRAINING_KEYS = ("preset", "iters", "seed", "weights", "final_val", "n_params", "wall_time_s",
                  "untrained", "torch")
-MIGRATE_CHUNK = 16  # sessions whose windows one job rebuilds in a new model (between rounds)
-
-
-class ModelRejectedError(EvapError):
-    """A model file that failed a check before a swap: the running model stays."""
-
-    status, kind = 422, "model_rejected"
-
-
-class SwapInProgressError(EvapError):
-    status, kind = 409, "swap_in_progress"
 
 
 class Backend:
@@ -230,10 +220,10 @@ class MetaBackend(Backend):
         self.per_session = 16
         self.engine = None
         self.old_engine = None  # during a swap: the engine the unmoved sessions are on
-        self._handles: set[MetaHandle] = set()  # open ones (worker thread)
+        self.handles: set[MetaHandle] = set()  # open ones (worker thread)
         self._settings = settings
 
-    def _engine(self, path: Path):
+    def new_engine(self, path: Path):
         """A new engine on ``path`` with its input support (any thread: a new object)."""
         from filters import meta
 
@@ -245,7 +235,7 @@ class MetaBackend(Backend):
         return engine
 
     def load(self, path: Path | None = None) -> None:  # worker thread
-        self.engine = self._engine(path or self._settings.model)
+        self.engine = self.new_engine(path or self._settings.model)
         self.n_ctx = int(self.engine.n_ctx)
         self.input_support = self.engine.input_support
 
@@ -255,72 +245,7 @@ class MetaBackend(Backend):
 
     @property
     def n_sessions(self) -> int:
-        return len(self._handles)
-
-    # --- model swap ----------------------------------------------------------------------
-    def prepare(self, path: Path):  # a thread of its own: loading must not stop the rounds
-        """The engine of the model file at ``path`` once it passed every check (it loads,
-        its meta.json is valid, it keeps the running model's window scheme, a dry step is
-        finite); :class:`ModelRejectedError` with the reason otherwise."""
-        path = Path(path)
-        try:
-            found = path.is_file()
-        except (OSError, ValueError) as exc:  # a name too long, a NUL byte, ...
-            raise ModelRejectedError(f"not a usable path: {exc}") from None
-        if not found:
-            raise ModelRejectedError(f"no model file at {path}")
-        try:
-            engine = self._engine(path)
-        except Exception as exc:  # torch's own errors, a meta.json without its keys, ...
-            raise ModelRejectedError(f"{path} does not load as a meta-filter model: "
-                                     f"{type(exc).__name__}: {exc}") from None
-        if (engine.n_ctx, engine.anchor) != (self.engine.n_ctx, self.engine.anchor):
-            raise ModelRejectedError(
-                f"{path} has another window scheme (n_ctx {engine.n_ctx}, anchor "
-                f"{engine.anchor}; running: {self.engine.n_ctx}, {self.engine.anchor}): the "
-                "sessions' windows cannot carry over; restart the service with it instead")
-        stream = engine.open()
-        try:
-            u = np.array([plant.U_S], dtype=np.float64)
-            y = np.array([[plant.X_S[1]]], dtype=np.float64)
-            r = engine.step_many([stream], u, y)[0]
-        finally:
-            engine.close(stream)
-        if not isinstance(r, Estimate) or not (np.isfinite(r.x_hat).all()
-                                               and np.isfinite(r.x_std).all()):
-            raise ModelRejectedError(f"{path}: a dry step at the nominal operating point is "
-                                     f"not finite ({r})")
-        if engine.digest == self.engine.digest:
-            raise ModelRejectedError(f"{path} is the model running now ({engine.digest})")
-        return engine
-
-    def begin_swap(self, engine) -> None:  # worker thread, between rounds
-        """From now on new sessions open on ``engine``; the others move by ``migrate_some``."""
-        self.old_engine, self.engine = self.engine, engine
-        self.input_support = engine.input_support
-
-    def migrate_some(self, n: int = MIGRATE_CHUNK) -> int:  # worker thread, between rounds
-        """Move up to n sessions from the old engine to the new one (their caches rebuilt
-        from their windows); returns how many are left. The old engine goes at 0."""
-        old, new = self.old_engine, self.engine
-        if old is None:
-            return 0
-        todo = [h for h in self._handles if h.current[0] is old][:n]
-        streams = [new.open() for _ in todo]
-        try:
-            new.restore_states(streams, [old.state_of(h.current[1]) for h in todo])
-        except BaseException:
-            for st in streams:
-                new.close(st)
-            raise
-        for h, st in zip(todo, streams, strict=True):
-            stale = h.current[1]
-            h.current = (new, st)
-            old.close(stale)
-        left = sum(1 for h in self._handles if h.current[0] is old)
-        if left == 0:
-            self.old_engine = None  # its cache is freed with it
-        return left
+        return len(self.handles)
 
     # --- sessions --------------------------------------------------------------------------
     def check_params(self, params):
@@ -335,13 +260,13 @@ class MetaBackend(Backend):
             h = MetaHandle(self.engine, self.engine.open())
         except self._capacity_error as exc:
             raise TooManySessionsError(f"meta_filter engine is full: {exc}") from None
-        self._handles.add(h)
+        self.handles.add(h)
         return h
 
     def close(self, h):
         engine, stream = h.current
         engine.close(stream)
-        self._handles.discard(h)
+        self.handles.discard(h)
 
     def snapshot(self, h):
         engine, stream = h.current
@@ -444,10 +369,8 @@ class Backends:
         return self._swap is not None
 
     async def swap_model(self, path: Path) -> dict:
-        """Load the model file at ``path`` beside the running one, check it, then move every
-        ``meta_filter`` session to it, a chunk between rounds, while samples keep flowing.
-        Returns the new model's identity once the swap is complete;
-        :class:`ModelRejectedError` (nothing changed) for a file that fails a check."""
+        """Swap the meta-filter's model for the file at ``path`` under load
+        (:func:`service.core.swap.swap_model`); one swap at a time."""
         meta = self._by_name.get("meta_filter")
         if meta is None:
             raise ModelNotLoadedError("no meta_filter model is running to swap: start the "
@@ -456,15 +379,7 @@ class Backends:
             raise SwapInProgressError("a model swap is in progress; try again once it is done")
         self._swap = asyncio.current_task()
         try:
-            engine = await asyncio.to_thread(meta.prepare, Path(path))
-            loop = asyncio.get_running_loop()
-            old = meta.model
-            await loop.run_in_executor(meta.executor, meta.begin_swap, engine)
-            log.info("model swap: %s -> %s (%s)", old["digest"], engine.digest, path)
-            while await loop.run_in_executor(meta.executor, meta.migrate_some):
-                pass  # one chunk per job: the rounds queued meanwhile run between them
-            log.info("model swap done: every session on %s", engine.digest)
-            return meta.model
+            return await swap.swap_model(meta, Path(path))
         finally:
             self._swap = None
 

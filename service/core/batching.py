@@ -110,7 +110,7 @@ class SampleQueue:
 
 
 class Queued(Protocol):
-    """A session as the batcher sees it (:class:`service.core.sessions.Session` is one): its
+    """A session as the batcher sees it (:class:`service.core.session.Session` is one): its
     queue, its filter (None until open), why it was closed."""
 
     filter: Any

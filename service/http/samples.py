@@ -17,7 +17,7 @@ async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
                         scope: str | None = None) -> dict:
     """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
     ``scope``: the caller's (its access was checked before: a writer)."""
-    store.check_intake()
+    store.intake.check()
     U, Y, batch = parse_samples(raw)
     job = store.submit(store.get(session_id, scope), U, Y, "http")
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing

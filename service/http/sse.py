@@ -38,7 +38,7 @@ from service.wire.codec import estimate_payload
 if TYPE_CHECKING:
     from filters.base import Estimate
     from service.core.metrics import Metrics
-    from service.core.sessions import Session
+    from service.core.session import Session
     from service.settings import Settings
 
 HEARTBEAT_S = 15.0  # a comment this often keeps proxies from closing an idle stream

@@ -25,7 +25,8 @@ from service.state.store import Opened, StateStore
 
 if TYPE_CHECKING:
     from service.core.metrics import Metrics
-    from service.core.sessions import Session, SessionStore
+    from service.core.session import Session
+    from service.core.sessions import SessionStore
 
 log = logging.getLogger("evap.state")
 

@@ -22,7 +22,7 @@ from service.core.errors import from_validation
 from service.wire.schemas import Sample, SampleBatch
 
 if TYPE_CHECKING:
-    from service.core.sessions import Session
+    from service.core.session import Session
 
 
 def _which(v: object) -> str:

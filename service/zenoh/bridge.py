@@ -13,11 +13,11 @@ Replicas (SPEC 9, ``EVAP_REPLICA_ID``): with a :class:`~service.core.placement.P
 Zenoh thread reads the session id off the key and, before decoding anything, keeps a sample
 of a session this replica does not own in the bounded ring of foreign samples
 (``evap_zenoh_foreign_total``) with the router's stamp; so does the loop for a session being
-taken over (:attr:`ZenohBridge.held`). A sample the Zenoh thread accepted while its session
+taken over (:class:`Routing`, the cluster's). A sample the Zenoh thread accepted while its session
 was ours is applied while the session is open here and not released, even if the view has
 changed since (the release drains the inbox first: :meth:`ZenohBridge.drain_inbox`). A
 replica taking a session over replays from the ring the samples stamped after the snapshot it
-loaded (:meth:`ZenohBridge.replay`). Estimates then carry ``replica`` and ``epoch``.
+loaded (:mod:`service.cluster.ring`). Estimates then carry ``replica`` and ``epoch``.
 
 The subscriber callback runs on a Zenoh thread: it copies the key and payload into a bounded
 inbox and, once per burst, wakes the event loop with ``loop.call_soon_threadsafe``; it never
@@ -36,10 +36,8 @@ import collections
 import contextlib
 import functools
 import logging
-import threading
 import time
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import zenoh
 
@@ -57,7 +55,8 @@ from service.zenoh.publisher import Publications
 
 if TYPE_CHECKING:
     from service.core.metrics import Metrics
-    from service.core.sessions import Session, SessionStore
+    from service.core.session import Session
+    from service.core.sessions import SessionStore
 
 log = logging.getLogger("evap.zenoh")
 
@@ -100,6 +99,18 @@ def restored_detail(s: Session) -> str:
             "before the restart were lost; resend them")
 
 
+class Routing(Protocol):
+    """A replica's say over the samples received (:class:`service.cluster.ring.SampleRouting`
+    is one); one process has none: every session is local."""
+
+    placement: Placement  # who owns a session; read from the Zenoh thread
+
+    def keep(self, sid: str, stamp: Stamp | None, payload: bytes,
+             foreign: bool = True) -> None: ...  # any thread: not applied here now
+
+    def holds_back(self, sid: str, open_here: bool) -> bool: ...  # loop: wait for a take-over
+
+
 class ZenohBridge:
     """One Zenoh session of the service: the subscriber, the publisher thread."""
 
@@ -113,14 +124,7 @@ class ZenohBridge:
         self._store: SessionStore | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._inbox: collections.deque[tuple[str, bytes, Stamp | None]] = collections.deque()
-        # Replicas only (None: one process, every session local).
-        self.placement: Placement | None = None
-        self.held: set[str] = set()  # local sessions whose samples go to the ring (handoff)
-        # A local session not open here: may its sample create it? (no: held for a take-over)
-        self.admit: Callable[[str], bool] | None = None
-        self._foreign: collections.deque[tuple[str, Stamp | None, bytes]] = \
-            collections.deque(maxlen=settings.foreign_ring)
-        self._foreign_lock = threading.Lock()
+        self.routing: Routing | None = None  # replicas only (None: every session local)
         self._drain_due = False
         self._lend_due = False  # a lend to the publisher thread is scheduled
 
@@ -128,10 +132,11 @@ class ZenohBridge:
     def up(self) -> bool:
         return self.session is not None and self.error is None
 
-    async def start(self, store: SessionStore, session: zenoh.Session | None = None) -> None:
-        """Open the Zenoh session (or use ``session``, a replica's, opened by the cluster)
-        and subscribe; on failure log it and stay down (HTTP runs)."""
-        self._store, self._loop = store, asyncio.get_running_loop()
+    async def start(self, store: SessionStore, session: zenoh.Session | None = None,
+                    routing: Routing | None = None) -> None:
+        """Open the Zenoh session (or use ``session`` and ``routing``, a replica's, from the
+        cluster) and subscribe; on failure log it and stay down (HTTP runs)."""
+        self._store, self._loop, self.routing = store, asyncio.get_running_loop(), routing
         if session is not None:
             self.session = session
         else:
@@ -183,17 +188,17 @@ class ZenohBridge:
         drain it (one wake-up per burst, not per message). A replica keeps a foreign
         session's sample in the ring instead, by its key, before decoding anything."""
         key = str(sample.key_expr)  # "evap/<id>/samples"
-        placement = self.placement
-        if placement is not None:
+        routing = self.routing
+        if routing is not None:
             sid = key.split("/")[1]
-            if not placement.is_local(sid):  # a view is replaced whole: safe from this thread
-                self.keep_foreign(sid, stamp_of(sample), sample.payload.to_bytes())
+            if not routing.placement.is_local(sid):  # a view is replaced whole: thread-safe
+                routing.keep(sid, stamp_of(sample), sample.payload.to_bytes())
                 return
         if len(self._inbox) >= self.settings.zenoh_queue:  # bounded, even if the loop stalls
             self.publications.lost(key.split("/")[1], "inbox_full")  # counted and reported
             return
         self._inbox.append((key, sample.payload.to_bytes(),
-                            stamp_of(sample) if placement is not None else None))
+                            stamp_of(sample) if routing is not None else None))
         if not self._drain_due:
             self._drain_due = True
             # RuntimeError: the loop is closed, the service is shutting down.
@@ -225,24 +230,25 @@ class ZenohBridge:
 
     def _handle(self, key: str, payload: bytes, stamp: Stamp | None = None) -> None:
         sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk
-        p = self.placement
-        if p is not None:
-            if not p.is_local(sid):
+        r = self.routing
+        if r is not None:
+            if not r.placement.is_local(sid):
                 # The view changed while it waited in the inbox: it arrived while the session
                 # was ours, and the new owner may not have it (it may have come before the
                 # joiner's subscriber existed: service.cluster.membership), so it is applied
                 # here while the session is open and not yet released; after that it is kept.
                 s = self._store.find(sid)
                 if s is None or s.closed or s.released:
-                    self.keep_foreign(sid, stamp, payload)
+                    r.keep(sid, stamp, payload)
                     return
-            elif sid in self.held or (self.admit is not None and self._store.find(sid) is None
-                                      and not self.admit(sid)):
-                self.keep_foreign(sid, stamp, payload, foreign=False)  # being taken over
+            elif r.holds_back(sid, self._store.find(sid) is not None):
+                r.keep(sid, stamp, payload, foreign=False)  # being taken over
                 return
-        self._apply(sid, payload, stamp)
+        self.apply(sid, payload, stamp)
 
-    def _apply(self, sid: str, payload: bytes, stamp: Stamp | None) -> None:
+    def apply(self, sid: str, payload: bytes, stamp: Stamp | None) -> None:
+        """Event loop: decode a samples payload of ``sid`` and queue it (a replica's replay of
+        its ring calls this too); a bad one is a counted drop and an error message."""
         try:
             U, Y, _ = parse_samples(payload)
             s = self._store.get_or_create(sid)
@@ -252,43 +258,6 @@ class ZenohBridge:
                                Reported(failed) if stamp is None else Stamped(failed, s, stamp))
         except EvapError as err:
             self._drop(sid, err)
-
-    # --- replicas: the ring of foreign samples ------------------------------------------
-    def keep_foreign(self, sid: str, stamp: Stamp | None, payload: bytes,
-                     foreign: bool = True) -> None:
-        """Any thread: keep a sample this replica does not apply now (the newest
-        ``EVAP_FOREIGN_RING`` are kept); counted if another replica owns its session."""
-        with self._foreign_lock:
-            self._foreign.append((sid, stamp, payload))
-        if foreign:
-            self.metrics.zenoh_foreign.inc()
-
-    def replay(self, sid: str, after: Stamp | None) -> int:
-        """Event loop, once ``sid`` is this replica's (restored or new): apply, in the
-        router's order, the kept samples of ``sid`` stamped after ``after`` (None: all);
-        returns how many. Samples without a stamp cannot be placed and are not replayed."""
-        with self._foreign_lock:
-            mine = [(st, p) for s, st, p in self._foreign if s == sid and st is not None]
-        mine.sort(key=lambda e: e[0])
-        n = 0
-        for st, payload in mine:
-            if after is None or st > after:
-                self._apply(sid, payload, st)
-                n += 1
-        return n
-
-    def count_kept(self, after: dict[str, Stamp | None]) -> int:
-        """How many kept samples of these sessions are stamped after ``after[sid]`` (what a
-        release leaves to the new owner's ring: its log says so, to compare with the take's)."""
-        with self._foreign_lock:
-            return sum(1 for sid, st, _ in self._foreign
-                       if sid in after and st is not None and (after[sid] is None
-                                                               or st > after[sid]))
-
-    def oldest_foreign(self) -> Stamp | None:
-        """The stamp of the oldest sample the ring still holds (what it covers from)."""
-        with self._foreign_lock:
-            return next((st for _, st, _ in self._foreign if st is not None), None)
 
     def _failed(self, sid: str, exc: BaseException) -> None:
         self._drop(sid, exc if isinstance(exc, EvapError) else EvapError(str(exc)))
@@ -313,7 +282,7 @@ class ZenohBridge:
                 s.notice_due = False
                 self.publications.error(s.id, s, "restored", restored_detail(s),
                                         k=s.restored["at_k"])
-            p = self.placement
+            p = None if self.routing is None else self.routing.placement
             self.publications.estimate(
                 s, est, None if p is None else {"replica": p.replica_id, "epoch": p.epoch})
             if not self._lend_due:

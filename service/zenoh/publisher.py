@@ -47,7 +47,7 @@ from service.wire.codec import x_hat_payload
 if TYPE_CHECKING:
     from filters.base import Estimate
     from service.core.metrics import Metrics
-    from service.core.sessions import Session
+    from service.core.session import Session
 
 log = logging.getLogger("evap.zenoh")
 

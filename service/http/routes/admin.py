@@ -16,8 +16,8 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.core.backends import ModelRejectedError, SwapInProgressError
 from service.core.errors import InvalidInputError, ModelNotLoadedError
+from service.core.swap import ModelRejectedError, SwapInProgressError
 from service.http.errors import error_responses
 from service.http.routes.deps import WRITE_ERRORS, AdminDep
 

@@ -28,7 +28,7 @@ from pydantic import BaseModel
 from service.access import authenticate, key_entry
 from service.access.cookie import COOKIE_NAME
 from service.core.errors import InvalidInputError, UnauthorizedError
-from service.core.sessions import Session
+from service.core.session import Session
 from service.http.errors import error_responses
 from service.http.routes.deps import READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
 from service.wire.codec import session_info, session_summary

@@ -75,7 +75,7 @@ async def create_session(request: Request, store: StoreDep, who: WriterDep) -> J
     except ValidationError as exc:
         raise from_validation(exc.errors()) from None
     body = body or SessionCreate()
-    store.check_intake()
+    store.intake.check()
     s = await store.opened(store.create(body.backend, body.params, body.session_id,
                                         tenant=who.tenant))
     return JSONResponse(session_created(s), status_code=201)
