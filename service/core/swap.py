@@ -11,17 +11,15 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from concurrent.futures import Executor
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 
 from filters.base import Estimate
 from plants import evaporator as plant
 from service.core.errors import EvapError
-
-if TYPE_CHECKING:
-    from service.core.backends import MetaBackend
 
 log = logging.getLogger("evap.backends")
 
@@ -36,6 +34,22 @@ class ModelRejectedError(EvapError):
 
 class SwapInProgressError(EvapError):
     status, kind = 409, "swap_in_progress"
+
+
+class MetaBackend(Protocol):
+    """What a swap needs of the meta-filter backend (:class:`service.core.backends.
+    MetaBackend` is one): its engines, its open sessions' handles and its worker."""
+
+    engine: Any  # the engine new sessions open on
+    old_engine: Any  # during a swap: the engine the unmoved sessions are on
+    handles: set  # the open sessions' handles: ``current`` is (engine, stream)
+    input_support: Any
+    executor: Executor  # its one worker thread
+
+    @property
+    def model(self) -> dict: ...  # the identity of the model new sessions get
+
+    def new_engine(self, path: Path) -> Any: ...  # an engine on that file (any thread)
 
 
 async def swap_model(meta: MetaBackend, path: Path) -> dict:
