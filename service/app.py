@@ -39,6 +39,7 @@ from service.core.sessions import SessionStore
 from service.core.swap import ModelRejectedError
 from service.http.errors import install_handlers
 from service.http.fastpath import SamplesFastPath
+from service.http.limits import BodyLimit
 from service.http.routes import admin, dashboard, events, health, sessions
 from service.http.routes.deps import ReaderDep
 from service.http.sse import EventHub
@@ -197,6 +198,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # In front of it and of the routers: a replica forwards another replica's sessions
     # (inert without EVAP_REPLICA_ID).
     app.add_middleware(Forwarding)
+    # Outermost of all: no body is read past its route's limit (service.http.limits).
+    app.add_middleware(BodyLimit)
     app.include_router(sessions.router)
     app.include_router(health.router)
     app.include_router(events.router)

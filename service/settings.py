@@ -76,6 +76,11 @@ class Settings(BaseSettings):
     idle_timeout_s: float = Field(3600.0, gt=0, description="evict sessions idle this long [s]")
     max_batch_samples: int = Field(1000, ge=1, description="samples in one POST at most")
     max_pending: int = Field(10000, ge=1, description="queued samples per session at most")
+    max_body_bytes: int = Field(
+        1 << 20, ge=1024, description="a samples body or Zenoh payload at most [bytes] (others: "
+        "64 KiB at most); larger ones are refused with 413 while they are read")
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="a request body must arrive whole within this time [s] (408)")
     microbatch_ms: float = Field(
         2.0, ge=0, description="meta_filter: wait this long [ms] to gather sessions in one call"
     )

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -175,6 +176,34 @@ def test_refusals_through_the_relay_are_the_owners(replicas, keys, acme):
             r.close()
         assert answers[0][0] == status and answers[0][1]["error"] == kind, answers[0]
         assert answers[1] == answers[0] and answers[2] == answers[0], answers
+
+
+def test_an_oversized_body_at_another_replica_is_refused_there(replicas, keys, acme):
+    # The body limit stands in front of forwarding: a non-owner refuses it at once (413, the
+    # limit named), forwards nothing, and the session at its owner is unchanged.
+    cluster, servers = replicas
+    sid = create(acme, servers["r1"], name_owned_by("r1", IDS, "big"))
+    relay = servers["r2"]
+    before = metric(httpx.get(relay.url + "/metrics", timeout=10).text,
+                    "evap_cluster_forwarded_total")
+    host, port = relay.url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10.0) as s:
+        s.sendall((f"POST /sessions/{sid}/samples HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                   f"Authorization: Bearer {keys['acme']}\r\n"
+                   "Content-Type: application/json\r\nContent-Length: 41000000\r\n\r\n")
+                  .encode())
+        answer = b""
+        while b"}" not in answer:
+            chunk = s.recv(65536)
+            assert chunk, answer
+            answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.split()[1] == b"413" and b"connection: close" in head.lower()
+    err = json.loads(body)
+    assert err["error"] == "body_too_large" and str(1 << 20) in err["detail"]
+    assert metric(httpx.get(relay.url + "/metrics", timeout=10).text,
+                  "evap_cluster_forwarded_total") == before
+    assert acme.get(f"{servers['r1'].url}/sessions/{sid}").json()["k"] == -1
 
 
 def test_a_client_that_leaves_the_relay_leaves_no_reader_and_the_limit_holds(replicas, keys,

@@ -99,6 +99,12 @@ MALFORMED = [
     ("missing y", b'{"u": [191.7, 215.9]}', "invalid_input"),
     ("a bare number", b"42", "invalid_input"),
     ("non-finite estimate", b'{"u": [1e300, 1e300], "y": [49.0]}', "non_finite_estimate"),
+    # legal JSON, but over EVAP_MAX_BODY_BYTES (1 MiB): refused by its size, never copied
+    ("oversized payload", b'{"u": [191.7, 215.9], "y": [49.7]' + b" " * (1 << 20) + b"}",
+     "body_too_large"),
+    # one sample more than EVAP_MAX_BATCH_SAMPLES (1000): refused before any is built
+    ("batch too large", json.dumps({"samples": [{"u": [191.7, 215.9], "y": [49.7]}] * 1001})
+     .encode(), "batch_too_large"),
 ]
 
 

@@ -57,6 +57,21 @@ class BatchTooLargeError(EvapError):
     status, kind = 413, "batch_too_large"
 
 
+class BodyTooLargeError(EvapError):
+    """A request body (or a Zenoh payload) over its limit (``EVAP_MAX_BODY_BYTES``): refused
+    while it is read, the rest never read; the connection is closed."""
+
+    status, kind = 413, "body_too_large"
+    headers = {"Connection": "close"}
+
+
+class BodyTimeoutError(EvapError):
+    """A request body that did not arrive whole within ``EVAP_BODY_TIMEOUT_S``."""
+
+    status, kind = 408, "body_timeout"
+    headers = {"Connection": "close"}
+
+
 class UnknownSessionError(EvapError):
     status, kind = 404, "unknown_session"
 

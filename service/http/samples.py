@@ -18,7 +18,7 @@ async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
     """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
     ``scope``: the caller's (its access was checked before: a writer)."""
     store.intake.check()
-    U, Y, batch = parse_samples(raw)
+    U, Y, batch = parse_samples(raw, store.settings.max_batch_samples)
     job = store.submit(store.get(session_id, scope), U, Y, "http")
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
     if batch:

@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
 
 from filters.base import Estimate
-from service.core.errors import from_validation
+from service.core.errors import BatchTooLargeError, from_validation
 from service.wire.schemas import Sample, SampleBatch
 
 if TYPE_CHECKING:
@@ -36,9 +36,17 @@ SamplesBody = Annotated[
 _SAMPLES = TypeAdapter(SamplesBody)
 
 
-def parse_samples(raw: bytes) -> tuple[np.ndarray, np.ndarray, bool]:
+def parse_samples(raw: bytes, max_samples: int | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                      bool]:
     """A samples body -> ``U`` (n, nu), ``Y`` (n, ny) and whether it was a batch; raises
-    :class:`MalformedJSONError` (not JSON) or :class:`InvalidInputError` (naming the field)."""
+    :class:`MalformedJSONError` (not JSON) or :class:`InvalidInputError` (naming the field).
+
+    With ``max_samples``, a batch of more is refused (:class:`BatchTooLargeError`) before any
+    sample is built: a body of n samples holds n + 1 objects, and no key or value of a legal
+    one holds a brace, so counting braces bounds the work by what is legal."""
+    if max_samples is not None and raw.count(b"{") - 1 > max_samples:
+        raise BatchTooLargeError(f"{raw.count(b'{') - 1} samples in one request; at most "
+                                 f"{max_samples} (EVAP_MAX_BATCH_SAMPLES)")
     try:
         body = _SAMPLES.validate_json(raw)
     except ValidationError as exc:

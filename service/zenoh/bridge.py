@@ -44,6 +44,7 @@ import zenoh
 from filters.base import Estimate
 from service.core.batching import Reported
 from service.core.errors import (
+    BodyTooLargeError,
     EvapError,
     UnknownSessionError,
 )
@@ -123,7 +124,7 @@ class ZenohBridge:
         self._sub = None
         self._store: SessionStore | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._inbox: collections.deque[tuple[str, bytes, Stamp | None]] = collections.deque()
+        self._inbox: collections.deque[tuple[str, bytes | int, Stamp | None]] = collections.deque()
         self.routing: Routing | None = None  # replicas only (None: every session local)
         self._drain_due = False
         self._lend_due = False  # a lend to the publisher thread is scheduled
@@ -189,15 +190,20 @@ class ZenohBridge:
         session's sample in the ring instead, by its key, before decoding anything."""
         key = str(sample.key_expr)  # "evap/<id>/samples"
         routing = self.routing
+        # An oversized payload is never copied: its size alone goes to the loop, which
+        # reports it (a replica leaves another's to its owner).
+        size = len(sample.payload)
+        oversized = size > self.settings.max_body_bytes
         if routing is not None:
             sid = key.split("/")[1]
             if not routing.placement.is_local(sid):  # a view is replaced whole: thread-safe
-                routing.keep(sid, stamp_of(sample), sample.payload.to_bytes())
+                if not oversized:
+                    routing.keep(sid, stamp_of(sample), sample.payload.to_bytes())
                 return
         if len(self._inbox) >= self.settings.zenoh_queue:  # bounded, even if the loop stalls
             self.publications.lost(key.split("/")[1], "inbox_full")  # counted and reported
             return
-        self._inbox.append((key, sample.payload.to_bytes(),
+        self._inbox.append((key, size if oversized else sample.payload.to_bytes(),
                             stamp_of(sample) if routing is not None else None))
         if not self._drain_due:
             self._drain_due = True
@@ -228,8 +234,13 @@ class ZenohBridge:
         while self._inbox:
             self._drain()
 
-    def _handle(self, key: str, payload: bytes, stamp: Stamp | None = None) -> None:
+    def _handle(self, key: str, payload: bytes | int, stamp: Stamp | None = None) -> None:
         sid = key.split("/")[1]  # "evap/<id>/samples": '*' matches exactly one chunk
+        if isinstance(payload, int):  # its size: over the limit, never copied
+            self._drop(sid, BodyTooLargeError(
+                f"a samples payload of {payload} bytes is larger than EVAP_MAX_BODY_BYTES="
+                f"{self.settings.max_body_bytes}: publish fewer samples per message"))
+            return
         r = self.routing
         if r is not None:
             if not r.placement.is_local(sid):
@@ -250,7 +261,7 @@ class ZenohBridge:
         """Event loop: decode a samples payload of ``sid`` and queue it (a replica's replay of
         its ring calls this too); a bad one is a counted drop and an error message."""
         try:
-            U, Y, _ = parse_samples(payload)
+            U, Y, _ = parse_samples(payload, self.settings.max_batch_samples)
             s = self._store.get_or_create(sid)
             # Nobody awaits a Zenoh job: a failure is reported as it happens.
             failed = functools.partial(self._failed, sid)

@@ -215,7 +215,7 @@ class Publications:
 
     def _count_published(self) -> None:
         # Counters added to in bulk: a prometheus counter takes a lock, and one increment
-        # per message in two threads convoyed on it under a burst (see service.zenoh.bridge's _drain).
+        # per message in two threads convoyed on it under a burst (see the bridge's _drain).
         for topic, n in self._n_published.items():
             if n:
                 self._published[topic].inc(n)

@@ -30,7 +30,7 @@ from service.access.cookie import COOKIE_NAME
 from service.core.errors import InvalidInputError, UnauthorizedError
 from service.core.session import Session
 from service.http.errors import error_responses
-from service.http.routes.deps import READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
+from service.http.routes.deps import BODY_ERRORS, READ_ERRORS, KeyReaderDep, ReaderDep, StoreDep
 from service.wire.codec import session_info, session_summary
 from service.wire.schemas import SessionId, SessionPage, SessionView
 
@@ -64,7 +64,7 @@ class LoginOut(BaseModel):
 
 
 @router.post("/dashboard/login", response_model=LoginOut, operation_id="dashboard_login",
-             responses=error_responses(*READ_ERRORS))
+             responses=error_responses(*READ_ERRORS, *BODY_ERRORS))
 async def login(request: Request, who: KeyReaderDep) -> JSONResponse:
     """Exchange the key of ``Authorization: Bearer`` for the dashboard's cookie: HttpOnly,
     SameSite=Strict, reading only, for 12 h or until the key is revoked."""

@@ -20,7 +20,12 @@ from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBea
 from service.access import Principal, Role, authorize, key_entry, require
 from service.access.cookie import COOKIE_NAME
 from service.core.backends import Backends
-from service.core.errors import ForbiddenError, UnauthorizedError
+from service.core.errors import (
+    BodyTimeoutError,
+    BodyTooLargeError,
+    ForbiddenError,
+    UnauthorizedError,
+)
 from service.core.metrics import Metrics
 from service.core.sessions import SessionStore
 from service.settings import Settings
@@ -86,7 +91,9 @@ async def admin_access(request: Request, _k: _Bearer) -> Principal:
 
 AUTH_DEPENDENCIES = (read_access, write_access, key_access, metrics_access, admin_access)
 READ_ERRORS = (UnauthorizedError,)
-WRITE_ERRORS = (UnauthorizedError, ForbiddenError)
+# every request with a body may also meet the body limits (service.http.limits)
+BODY_ERRORS = (BodyTooLargeError, BodyTimeoutError)
+WRITE_ERRORS = (UnauthorizedError, ForbiddenError, *BODY_ERRORS)
 
 StoreDep = Annotated[SessionStore, Depends(_store)]
 SettingsDep = Annotated[Settings, Depends(_settings)]
