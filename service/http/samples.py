@@ -12,13 +12,20 @@ import asyncio
 from service.core.sessions import SessionStore
 from service.wire.codec import estimate_dict, parse_samples
 
+# A body this large (about 400 samples) takes a few milliseconds to parse: it is parsed in a
+# worker thread, so that the event loop gets the GIL back at the interpreter's switch
+# interval meanwhile instead of waiting for the whole parse.
+PARSE_OFF_LOOP_BYTES = 32 * 1024
+
 
 async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
                         scope: str | None = None) -> dict:
     """The body of POST /sessions/{id}/samples -> the answer; raises :class:`EvapError`.
     ``scope``: the caller's (its access was checked before: a writer)."""
     store.intake.check()
-    U, Y, batch = parse_samples(raw, store.settings.max_batch_samples)
+    most = store.settings.max_batch_samples
+    U, Y, batch = parse_samples(raw, most) if len(raw) < PARSE_OFF_LOOP_BYTES else \
+        await asyncio.to_thread(parse_samples, raw, most)
     job = store.submit(store.get(session_id, scope), U, Y, "http")
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
     if batch:
