@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from plants import evaporator as plant
+from plants import registry
 from training.io import load_experiments, save_experiments
 from training.simulate import sample_instances
 
@@ -106,7 +107,9 @@ def test_save_load_round_trip(tmp_path):
     sets.pop("n_rejected")
     save_experiments(tmp_path / "r.npz", sets)  # tensors in, defaults for names and Ts
     got = load_experiments(tmp_path / "r.npz")
-    assert set(got) == {*ARRAYS, "param_names", "Ts"}
+    assert set(got) == {*ARRAYS, "param_names", "Ts", "plant", "plant_fingerprint"}
+    assert str(got["plant"]) == "evaporator"  # the file names its class (SPEC 11.2)
+    assert str(got["plant_fingerprint"]) == registry.builtin("evaporator").fingerprint
     for key in ARRAYS:
         np.testing.assert_array_equal(got[key], sets[key].numpy())
     raw = np.load(tmp_path / "r.npz", allow_pickle=False)  # what another reader sees

@@ -214,7 +214,8 @@ def test_operating_rests_at_exactly_u_s_then_moves():
 
 
 def test_slow_prbs_has_its_amplitude_and_hold_range():
-    prior = sim.ClassPrior(inputs="slow_prbs", slow_amplitude=(10.0, 10.0), slow_hold=(10, 100))
+    # amplitudes are fractions of the class's band u_s +/- 20: 0.5 is +/-10
+    prior = sim.ClassPrior(inputs="slow_prbs", slow_amplitude=(0.5, 0.5), slow_hold=(10, 100))
     u = sim.sample_inputs(100, 2000, gen(33), prior).numpy() - U_S
     np.testing.assert_allclose(np.abs(u), 10.0, rtol=0, atol=1e-12)
     lengths, levels = _interior_runs(u)

@@ -1,13 +1,18 @@
-"""Instances of the evaporation-process class and their batched torch simulation (SPEC 1).
+"""Instances of a plant class and their batched torch simulation (SPEC 1, SPEC 11).
 
-An *instance* is: 19 parameters ``nominal * (1 + 0.2 U[-1,1])``, an initial state
-``x_s * (1 + 0.2 U[-1,1])``, an input around ``u_s`` of one of the kinds of
+An *instance* of a class (:mod:`plants`; the evaporator unless the prior names another) is:
+its parameters ``nominal * (1 + spread U[-1,1])``, an initial state
+``x_s * (1 + x0_spread U[-1,1])``, an input around ``u_s`` of one of the kinds of
 :data:`INPUT_KINDS` (the paper's PRBS by default, SPEC 1.4) and the noise sequences
-``w ~ N(0, diag(0.5, 0.5))``, ``v ~ N(0, 2)``. :func:`sample_instances` draws instances
-with an explicit ``torch.Generator`` and rejects (and redraws) any whose true or noiseless
-trajectory leaves the physical range ``0 < X2 <= 100``, ``P2 > 0``.
+``w ~ N(0, diag(Q))``, ``v ~ N(0, diag(R))`` (the evaporator: ``diag(0.5, 0.5)``, 2).
+:func:`sample_instances` draws instances with an explicit ``torch.Generator`` and rejects
+(and redraws) any whose true or noiseless trajectory leaves the states' physical range
+(the evaporator: ``0 < X2 <= 100``, ``P2 > 0``).
 
-Every instance is simulated with the one RK4 map of :mod:`plants.evaporator`, batched over
+Input levels are given relative to the class's band ``u_s +/- u_amplitude``: an amplitude
+(or band) of 1 is the whole band, per channel (the evaporator: +/-20).
+
+Every instance is simulated with the class's one RK4 map (``PlantClass.rk4``), batched over
 instances: the true trajectory (with ``w``) and the noiseless one (``w = 0``) are stepped
 together as one batch of ``2n``, so a call costs about the same for 32 instances as for
 a thousand (the cost is Python per-op overhead, not arithmetic).
@@ -22,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from plants import evaporator as plant
+from plants import mathns, registry
+from plants.declaration import PlantClass
 
 # Input kinds (SPEC 1.4). Every kind is piecewise constant in u_s +/- band except ``sines``,
 # which is smooth: it is kept out of the training mixture, to judge the model on an input
@@ -32,33 +38,64 @@ INPUT_KINDS = ("prbs", "slow_prbs", "steps", "operating", "sines", "mixture")
 # The training prior: every kind a plant in operation sees, with the paper's PRBS kept as a
 # large share. Within the mixture the slow PRBS draws its amplitude and hold range widely.
 MIXTURE = (("prbs", 0.30), ("steps", 0.25), ("slow_prbs", 0.20), ("operating", 0.25))
-MIXTURE_SLOW_AMPLITUDE = (2.0, 20.0)
+MIXTURE_SLOW_AMPLITUDE = (0.1, 1.0)  # fractions of the band (the evaporator: 2..20)
 MIXTURE_SLOW_HOLD = (10, 300)
 
 
 @dataclass(frozen=True)
 class ClassPrior:
-    """The distribution of instances (SPEC 1 defaults)."""
+    """The distribution of instances of the class ``plant`` (a built-in name or a file).
 
-    param_spread: float = 0.2  # each parameter * (1 + spread * U[-1, 1])
-    x0_spread: float = 0.2  # x0 = x_s * (1 + spread * U[-1, 1]) per component
+    Amplitudes and bands are fractions of the class's ``u_amplitude`` per channel. The
+    spreads, noise and Ts default (None) to the class's own; the defaults of the other
+    fields are SPEC 1's."""
+
+    param_spread: float | tuple | None = None  # each parameter * (1 + spread * U[-1, 1])
+    x0_spread: float | tuple | None = None  # x0 = x_s * (1 + spread * U[-1, 1]) per component
     inputs: str = "prbs"  # input kind, one of INPUT_KINDS
-    prbs_amplitude: float = 20.0  # u = u_s +/- amplitude, per channel
+    prbs_amplitude: float = 1.0  # u = u_s +/- amplitude * u_amplitude, per channel
     hold_min: int = 2  # PRBS hold length, uniform integer in [hold_min, hold_max]
     hold_max: int = 10
-    band: float = 20.0  # steps, operating, sines: levels in u_s +/- band
-    slow_amplitude: tuple[float, float] = (10.0, 10.0)  # slow_prbs: amplitude ~ U[lo, hi]
+    band: float = 1.0  # steps, operating, sines: levels in u_s +/- band * u_amplitude
+    slow_amplitude: tuple[float, float] = (0.5, 0.5)  # slow_prbs: amplitude ~ U[lo, hi]
     slow_hold: tuple[int, int] = (10, 100)  # slow_prbs: hold ~ uniform integer in [lo, hi]
     step_hold_max: int = 500  # steps: hold lengths log-uniform over 1..step_hold_max
     rest_fraction: tuple[float, float] = (0.1, 0.5)  # operating: at rest for U[lo, hi] * T
     sine_period: tuple[float, float] = (30.0, 400.0)  # sines: period log-uniform [s]
     mixture: tuple[tuple[str, float], ...] = MIXTURE  # (kind, weight) of ``mixture``
-    q_diag: tuple[float, float] = plant.Q_DIAG  # process-noise covariance
-    r_var: float = plant.R_VAR  # measurement-noise variance
-    Ts: float = plant.TS
+    q_diag: tuple | None = None  # process-noise covariance diagonal
+    r_var: float | tuple | None = None  # measurement-noise variance (diagonal)
+    Ts: float | None = None
+    plant: str = registry.DEFAULT  # the class: a built-in name or a plant-class file
+
+    @property
+    def cls(self) -> PlantClass:
+        return registry.load(self.plant)
 
 
-DEFAULT_PRIOR = ClassPrior()
+def class_prior(plant: str | PlantClass = registry.DEFAULT, **changes) -> ClassPrior:
+    """The prior of a class with its spreads, noise and Ts written out (scalars where the
+    class has one value for every component, as the evaporator does), and ``changes``."""
+    pc = registry.load(plant)
+    one = lambda v: v[0] if len(set(v)) == 1 else tuple(v)  # noqa: E731
+    spec = plant if isinstance(plant, str) else pc.name
+    return ClassPrior(param_spread=one(pc.spread), x0_spread=one(pc.x0_spread),
+                      q_diag=tuple(pc.Q), r_var=pc.R[0] if pc.ny == 1 else tuple(pc.R),
+                      Ts=pc.Ts, plant=spec, **changes)
+
+
+def resolved(prior: ClassPrior) -> dict:
+    """The prior's spreads and noise as float64 tensors of the class's sizes, and Ts."""
+    pc = prior.cls
+    pick = lambda v, own: torch.tensor(own if v is None else v, dtype=torch.float64)  # noqa: E731
+    return {"spread": pick(prior.param_spread, pc.spread).expand(len(pc.params)),
+            "x0_spread": pick(prior.x0_spread, pc.x0_spread).expand(pc.nx),
+            "q": pick(prior.q_diag, pc.Q).expand(pc.nx),
+            "r": pick(prior.r_var, pc.R).expand(pc.ny),
+            "Ts": pc.Ts if prior.Ts is None else prior.Ts}
+
+
+DEFAULT_PRIOR = class_prior()
 
 
 def _uniform(n: int, m: int, gen: torch.Generator, device) -> torch.Tensor:
@@ -67,15 +104,18 @@ def _uniform(n: int, m: int, gen: torch.Generator, device) -> torch.Tensor:
 
 
 def sample_params(n: int, gen: torch.Generator, prior: ClassPrior = DEFAULT_PRIOR, device="cpu"):
-    """(n, 19) parameters in ``plant.PARAM_NAMES`` order."""
-    nominal = torch.tensor(plant.NOMINAL, dtype=torch.float64, device=device)
-    return nominal * (1.0 + prior.param_spread * _uniform(n, plant.N_PARAMS, gen, device))
+    """(n, n_params) parameters in the class's ``param_names`` order."""
+    pc = prior.cls
+    nominal = torch.tensor(pc.nominal, dtype=torch.float64, device=device)
+    spread = resolved(prior)["spread"].to(device)
+    return nominal * (1.0 + spread * _uniform(n, len(pc.params), gen, device))
 
 
 def sample_x0(n: int, gen: torch.Generator, prior: ClassPrior = DEFAULT_PRIOR, device="cpu"):
-    """(n, 2) initial states."""
-    x_s = torch.tensor(plant.X_S, dtype=torch.float64, device=device)
-    return x_s * (1.0 + prior.x0_spread * _uniform(n, plant.NX, gen, device))
+    """(n, nx) initial states."""
+    pc = prior.cls
+    x_s = torch.tensor(pc.x_s, dtype=torch.float64, device=device)
+    return x_s * (1.0 + resolved(prior)["x0_spread"].to(device) * _uniform(n, pc.nx, gen, device))
 
 
 def _level_index(holds: torch.Tensor, T: int) -> torch.Tensor:
@@ -86,43 +126,51 @@ def _level_index(holds: torch.Tensor, T: int) -> torch.Tensor:
 
 
 def _per_channel(a: torch.Tensor, n: int, T: int) -> torch.Tensor:
-    """(n * 2, T) rows (instance-major, then channel) -> (n, T, 2) float64."""
-    return a.reshape(n, plant.NU, T).transpose(1, 2).to(torch.float64)
+    """(n * nu, T) rows (instance-major, then channel) -> (n, T, nu) float64."""
+    return a.reshape(n, -1, T).transpose(1, 2).to(torch.float64)
+
+
+def _row_scale(scale: torch.Tensor, n: int) -> torch.Tensor:
+    """(nu,) per-channel scale -> (n * nu, 1), the rows of :func:`_per_channel`."""
+    return scale.repeat(n)[:, None]
 
 
 def sample_prbs(n: int, T: int, gen: torch.Generator, prior: ClassPrior = DEFAULT_PRIOR,
                 device="cpu", hold: tuple[int, int] | None = None) -> torch.Tensor:
-    """(n, T, 2) signs in {-1, +1}: one independent PRBS per instance and channel.
+    """(n, T, nu) signs in {-1, +1}: one independent PRBS per instance and channel.
 
     Random initial sign; each level is held for an integer number of samples drawn
     uniformly from ``hold`` = (lo, hi) (default ``hold_min..hold_max``), then the sign flips.
     """
     lo, hi = hold or (prior.hold_min, prior.hold_max)
     n_levels = T // lo + 1  # enough levels to cover T samples
-    holds = torch.randint(lo, hi + 1, (n * plant.NU, n_levels), generator=gen, device=device)
+    nu = prior.cls.nu
+    holds = torch.randint(lo, hi + 1, (n * nu, n_levels), generator=gen, device=device)
     level = _level_index(holds, T)
-    sign0 = torch.randint(0, 2, (n * plant.NU, 1), generator=gen, device=device) * 2 - 1
+    sign0 = torch.randint(0, 2, (n * nu, 1), generator=gen, device=device) * 2 - 1
     return _per_channel(sign0 * (1 - 2 * (level % 2)), n, T)
 
 
-def sample_steps(n: int, T: int, gen: torch.Generator, band: float, hold_max: int,
+def sample_steps(n: int, T: int, gen: torch.Generator, band: torch.Tensor, hold_max: int,
                  device="cpu") -> torch.Tensor:
-    """(n, T, 2) offsets from u_s: each hold's level uniform in [-band, band] per channel,
-    hold lengths log-uniform over 1..hold_max (as many short moves as long rests)."""
-    R = n * plant.NU
+    """(n, T, nu) offsets from u_s: each hold's level uniform in [-band, band] per channel
+    (band (nu,), absolute), hold lengths log-uniform over 1..hold_max (as many short moves
+    as long rests)."""
+    R = n * len(band)
     log_hold = torch.rand(R, T, generator=gen, dtype=torch.float64, device=device)
     holds = torch.exp(log_hold * math.log(hold_max + 1)).long().clamp(1, hold_max)
-    levels = band * _uniform(R, T, gen, device)  # T levels are enough: holds are >= 1
+    levels = _row_scale(band, n) * _uniform(R, T, gen, device)  # T levels: holds are >= 1
     return _per_channel(torch.gather(levels, 1, _level_index(holds, T)), n, T)
 
 
-def sample_sines(n: int, T: int, gen: torch.Generator, band: float,
+def sample_sines(n: int, T: int, gen: torch.Generator, band: torch.Tensor,
                  period: tuple[float, float], device="cpu") -> torch.Tensor:
-    """(n, T, 2) offsets from u_s: one sinusoid per channel, amplitude U[band/4, band],
-    period log-uniform over ``period`` samples, random phase (smooth: not in the prior)."""
-    R = n * plant.NU
+    """(n, T, nu) offsets from u_s: one sinusoid per channel, amplitude U[band/4, band]
+    (band (nu,), absolute), period log-uniform over ``period`` samples, random phase
+    (smooth: not in the prior)."""
+    R = n * len(band)
     r = torch.rand(R, 3, generator=gen, dtype=torch.float64, device=device)
-    amp = band * (0.25 + 0.75 * r[:, :1])
+    amp = _row_scale(band, n) * (0.25 + 0.75 * r[:, :1])
     lo, hi = math.log(period[0]), math.log(period[1])
     per = torch.exp(lo + (hi - lo) * r[:, 1:2])
     k = torch.arange(T, dtype=torch.float64, device=device)
@@ -131,32 +179,35 @@ def sample_sines(n: int, T: int, gen: torch.Generator, band: float,
 
 def sample_inputs(n: int, T: int, gen: torch.Generator, prior: ClassPrior = DEFAULT_PRIOR,
                   device="cpu") -> torch.Tensor:
-    """(n, T, 2) inputs u of the prior's kind (:data:`INPUT_KINDS`), absolute units."""
-    u_s = torch.tensor(plant.U_S, dtype=torch.float64, device=device)
+    """(n, T, nu) inputs u of the prior's kind (:data:`INPUT_KINDS`), absolute units."""
+    u_s = torch.tensor(prior.cls.u_s, dtype=torch.float64, device=device)
     return u_s + _input_offsets(prior.inputs, n, T, gen, prior, device)
 
 
 def _input_offsets(kind: str, n: int, T: int, gen: torch.Generator, prior: ClassPrior,
                    device) -> torch.Tensor:
+    pc = prior.cls
+    amplitude = torch.tensor(pc.u_amplitude, dtype=torch.float64, device=device)
+    band = prior.band * amplitude
     if kind == "prbs":
-        return prior.prbs_amplitude * sample_prbs(n, T, gen, prior, device)
+        return prior.prbs_amplitude * amplitude * sample_prbs(n, T, gen, prior, device)
     if kind == "slow_prbs":
-        lo, hi = prior.slow_amplitude
-        amp = lo + (hi - lo) * torch.rand(n, 1, plant.NU, generator=gen, dtype=torch.float64,
+        lo, hi = prior.slow_amplitude[0] * amplitude, prior.slow_amplitude[1] * amplitude
+        amp = lo + (hi - lo) * torch.rand(n, 1, pc.nu, generator=gen, dtype=torch.float64,
                                           device=device)
         return amp * sample_prbs(n, T, gen, prior, device, hold=prior.slow_hold)
     if kind == "steps":
-        return sample_steps(n, T, gen, prior.band, prior.step_hold_max, device)
+        return sample_steps(n, T, gen, band, prior.step_hold_max, device)
     if kind == "operating":  # at rest at exactly u_s (both channels), then steps
         lo, hi = prior.rest_fraction
         frac = lo + (hi - lo) * torch.rand(n, 1, generator=gen, dtype=torch.float64,
                                            device=device)
         rest = (frac * T).long()  # (n, 1)
         k = torch.arange(T, device=device)
-        off = sample_steps(n, T, gen, prior.band, prior.step_hold_max, device)
+        off = sample_steps(n, T, gen, band, prior.step_hold_max, device)
         return off * (k[None, :] >= rest)[:, :, None]
     if kind == "sines":
-        return sample_sines(n, T, gen, prior.band, prior.sine_period, device)
+        return sample_sines(n, T, gen, band, prior.sine_period, device)
     if kind == "mixture":
         kinds = [k for k, _ in prior.mixture]
         weights = torch.tensor([w for _, w in prior.mixture], dtype=torch.float64)
@@ -165,7 +216,7 @@ def _input_offsets(kind: str, n: int, T: int, gen: torch.Generator, prior: Class
                                                       device=device))
         inner = dataclasses.replace(prior, slow_amplitude=MIXTURE_SLOW_AMPLITUDE,
                                     slow_hold=MIXTURE_SLOW_HOLD)
-        out = torch.empty(n, T, plant.NU, dtype=torch.float64, device=device)
+        out = torch.empty(n, T, pc.nu, dtype=torch.float64, device=device)
         for i, k in enumerate(kinds):
             rows = (which == i).nonzero().flatten()
             if len(rows):
@@ -175,54 +226,84 @@ def _input_offsets(kind: str, n: int, T: int, gen: torch.Generator, prior: Class
 
 
 def simulate(params: torch.Tensor, x0: torch.Tensor, u: torch.Tensor,
-             w: torch.Tensor | None = None, Ts: float = plant.TS) -> torch.Tensor:
+             w: torch.Tensor | None = None, Ts: float | None = None,
+             plant: str | PlantClass = registry.DEFAULT) -> torch.Tensor:
     """States x[0..T-1] of ``x[k+1] = RK4(x[k], u[k]) + w[k]`` from ``x[0] = x0``.
 
-    params (B, 19), x0 (B, 2), u (B, T, 2), w (B, T, 2) or None (noiseless).
-    Returns x (B, T, 2), float64 like the inputs, on their device.
+    params (B, n_params), x0 (B, nx), u (B, T, nu), w (B, T, nx) or None (noiseless); Ts
+    the class's by default. Returns x (B, T, nx), float64 like the inputs, on their device.
 
     The loop over samples is Python-overhead bound. On the CPU it runs on numpy views of
     the same memory, whose per-operation cost on small arrays is about 4x lower than
     torch's; on an accelerator it runs on the tensors themselves.
     """
+    pc = registry.load(plant)
     T = u.shape[1]
     on_cpu = x0.device.type == "cpu"
     conv = (lambda t: t.detach().numpy()) if on_cpu else (lambda t: t)
-    p = [conv(pi) for pi in params.unbind(-1)]
-    u1, u2 = conv(u[..., 0].T.contiguous()), conv(u[..., 1].T.contiguous())  # (T, B)
-    wt = None if w is None else conv(w.permute(2, 1, 0).contiguous())  # (2, T, B)
-    x = (conv(x0[:, 0]), conv(x0[:, 1]))
+    m = mathns.NUMPY if on_cpu else mathns.TORCH
+    p = pc.named([conv(pi) for pi in params.unbind(-1)])
+    uk = [conv(u[..., j].T.contiguous()) for j in range(pc.nu)]  # nu x (T, B)
+    wt = None if w is None else conv(w.permute(2, 1, 0).contiguous())  # (nx, T, B)
+    x = tuple(conv(x0[:, i]) for i in range(pc.nx))
     xs = [x]
     for k in range(T - 1):
-        x = plant.rk4_step(x, (u1[k], u2[k]), p, Ts)
+        x = pc.rk4(x, tuple(uj[k] for uj in uk), p, m, Ts)
         if wt is not None:
-            x = (x[0] + wt[0, k], x[1] + wt[1, k])
+            x = tuple(xi + wt[i, k] for i, xi in enumerate(x))
         xs.append(x)
     if on_cpu:
         return torch.from_numpy(np.stack([np.stack(xi, axis=-1) for xi in xs], axis=1))
     return torch.stack([torch.stack(xi, dim=-1) for xi in xs], dim=1)
 
 
-def in_physical_range(x: torch.Tensor) -> torch.Tensor:
-    """(B,) bool: every sample of x (B, T, 2) has 0 < X2 <= 100 and P2 > 0 (NaN fails)."""
-    X2, P2 = x[..., 0], x[..., 1]
-    return ((X2 > 0) & (X2 <= 100) & (P2 > 0)).all(dim=1)
+def outputs(params: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
+            plant: str | PlantClass = registry.DEFAULT) -> torch.Tensor:
+    """Noiseless outputs h(x, u, p) (B, T, ny) of states x (B, T, nx) under inputs u."""
+    pc = registry.load(plant)
+    on_cpu = x.device.type == "cpu"
+    conv = (lambda t: t.detach().numpy()) if on_cpu else (lambda t: t)
+    m = mathns.NUMPY if on_cpu else mathns.TORCH
+    p = pc.named([conv(pi[:, None]) for pi in params.unbind(-1)])
+    ys = pc.output([conv(x[..., i]) for i in range(pc.nx)],
+                   [conv(u[..., j]) for j in range(pc.nu)], p, m)
+    shape = x.shape[:2]
+    if on_cpu:
+        return torch.from_numpy(np.stack([np.broadcast_to(y, shape) for y in ys], axis=-1))
+    return torch.stack([torch.broadcast_to(torch.as_tensor(y), shape) for y in ys], dim=-1)
+
+
+def in_physical_range(x: torch.Tensor, plant: str | PlantClass = registry.DEFAULT
+                      ) -> torch.Tensor:
+    """(B,) bool: every sample of x (B, T, nx) lies in each state's ``low < x <= high``
+    (the evaporator: 0 < X2 <= 100 and P2 > 0); NaN fails."""
+    ok = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+    for i, v in enumerate(registry.load(plant).states):
+        xi = x[..., i]
+        inside = xi == xi  # NaN fails
+        if v.low is not None:
+            inside = inside & (xi > v.low)
+        if v.high is not None:
+            inside = inside & (xi <= v.high)
+        ok = ok & inside.all(dim=1)
+    return ok
 
 
 def _draw(n: int, T: int, gen: torch.Generator, prior: ClassPrior, device) -> dict:
     """n candidate instances, not yet checked against the physical range."""
+    pc, r = prior.cls, resolved(prior)
     params = sample_params(n, gen, prior, device)
     x0 = sample_x0(n, gen, prior, device)
     u = sample_inputs(n, T, gen, prior, device)
-    q_std = torch.tensor(prior.q_diag, dtype=torch.float64, device=device).sqrt()
-    w = torch.randn(n, T, plant.NX, generator=gen, dtype=torch.float64, device=device) * q_std
-    v = torch.randn(n, T, plant.NY, generator=gen, dtype=torch.float64, device=device)
-    v = v * prior.r_var**0.5
+    q_std = r["q"].to(device).sqrt()
+    w = torch.randn(n, T, pc.nx, generator=gen, dtype=torch.float64, device=device) * q_std
+    v = torch.randn(n, T, pc.ny, generator=gen, dtype=torch.float64, device=device)
+    v = v * r["r"].to(device).sqrt()
     # True and noiseless trajectories in one batch of 2n (the noiseless one has w = 0).
     both = simulate(torch.cat([params, params]), torch.cat([x0, x0]), torch.cat([u, u]),
-                    torch.cat([w, torch.zeros_like(w)]), prior.Ts)
+                    torch.cat([w, torch.zeros_like(w)]), r["Ts"], pc)
     x, x_noiseless = both[:n], both[n:]
-    y = x[..., 1:2] + v
+    y = outputs(params, x, u, pc) + v
     return {"u": u, "y": y, "x": x, "x_noiseless": x_noiseless, "params": params}
 
 
@@ -230,16 +311,18 @@ def sample_instances(n: int, T: int, gen: torch.Generator, prior: ClassPrior = D
                      device="cpu") -> dict:
     """n accepted instances of length T as float64 tensors.
 
-    Returns a dict with ``u`` (n,T,2), ``y`` (n,T,1), ``x`` (n,T,2), ``x_noiseless``
-    (n,T,2), ``params`` (n,19) and ``n_rejected`` (int). Candidates are drawn in rounds
-    (about 7% are rejected), so the result depends only on ``gen``'s seed, n and T.
+    Returns a dict with ``u`` (n,T,nu), ``y`` (n,T,ny), ``x`` (n,T,nx), ``x_noiseless``
+    (n,T,nx), ``params`` (n,n_params) and ``n_rejected`` (int). Candidates are drawn in
+    rounds (the evaporator: about 7% are rejected), so the result depends only on
+    ``gen``'s seed, n and T (and the prior).
     """
     parts: dict[str, list[torch.Tensor]] = {}
     have, n_rejected = 0, 0
     while have < n:
         m = max(8, int((n - have) * 1.15) + 1)
         cand = _draw(m, T, gen, prior, device)
-        ok = in_physical_range(cand["x"]) & in_physical_range(cand["x_noiseless"])
+        pc = prior.cls
+        ok = in_physical_range(cand["x"], pc) & in_physical_range(cand["x_noiseless"], pc)
         n_rejected += int((~ok).sum())
         for key, val in cand.items():
             parts.setdefault(key, []).append(val[ok])
