@@ -1,8 +1,10 @@
 """CasADi functions of the EKFs: the RK4 map, its Jacobian and the whole EKF step.
 
-The RK4 map is :func:`plants.evaporator.rk4_step` evaluated on SX symbols: the equations are
-written once, in ``plant``, and never again here. The parameters are a Function input,
-so one compiled Function serves every instance of the class.
+The RK4 map is a plant class's ``PlantClass.rk4`` evaluated on SX symbols with the CasADi
+math namespace, and the output map its ``h``: the equations are written once, in the
+class's file, and never again here. The parameters are a Function input, so one compiled
+Function serves every instance of the class. An *augmented* map carries some parameters
+as constant states after the class's own (``dtheta/dt = 0``).
 
 :func:`ekf_step_function` wraps one full EKF step (Joseph-form update with ``y[k]``, then
 the prediction with ``u[k]``) in a single CasADi Function. Called from Python through
@@ -25,27 +27,55 @@ import casadi as ca
 import numpy as np
 
 from plants import evaporator as plant
+from plants import mathns, registry
+from plants.declaration import PlantClass
 
 # Index of UA2 in the parameter vector; the augmented EKF carries it as its third state.
 UA2_INDEX = plant.PARAM_NAMES.index("UA2")
 
 
+def _symbols(pc: PlantClass, augment: tuple[str, ...]):
+    """SX inputs x (nx + len(augment),), u, p and the lists f and h read (p's augmented
+    entries replaced by the states that carry them)."""
+    n_p = len(pc.params)
+    x = ca.SX.sym("x", pc.nx + len(augment))
+    u, p = ca.SX.sym("u", pc.nu), ca.SX.sym("p", n_p)
+    p_list = [p[i] for i in range(n_p)]
+    for k, name in enumerate(augment):
+        p_list[pc.param_names.index(name)] = x[pc.nx + k]
+    return x, u, p, [x[i] for i in range(pc.nx)], [u[i] for i in range(pc.nu)], p_list
+
+
+def class_map(pc: PlantClass, Ts: float | None = None,
+              augment: tuple[str, ...] = ()) -> ca.Function:
+    """``f(x, u, p) -> x_next``: the class's RK4 map (SPEC 1.1) as a CasADi SX Function.
+
+    x: (nx,) the class's state, then one entry per name in ``augment`` (parameters carried
+    over unchanged, ``p``'s entries for them ignored); u: (nu,); p: (n_params,) in the
+    class's ``param_names`` order. ``Ts``: the class's by default.
+    """
+    x, u, p, xs, us, p_list = _symbols(pc, augment)
+    x_next = pc.rk4(xs, us, p_list, mathns.CASADI, Ts)
+    x_next = (*x_next, *(x[pc.nx + k] for k in range(len(augment))))
+    return ca.Function("f", [x, u, p], [ca.vertcat(*x_next)], ["x", "u", "p"], ["x_next"])
+
+
+def class_output(pc: PlantClass, augment: tuple[str, ...] = ()) -> ca.Function:
+    """``h(x, u, p) -> y``: the class's output map on the (augmented) state of
+    :func:`class_map`."""
+    x, u, p, xs, us, p_list = _symbols(pc, augment)
+    y = pc.output(xs, us, p_list, mathns.CASADI)
+    return ca.Function("h", [x, u, p], [ca.vertcat(*y)], ["x", "u", "p"], ["y"])
+
+
 def evaporator_map(Ts: float = plant.TS, augmented: bool = False) -> ca.Function:
-    """``f(x, u, p) -> x_next``: the RK4 map of SPEC 1 as a CasADi SX Function.
+    """``f(x, u, p) -> x_next``: the evaporator's RK4 map of SPEC 1 as a CasADi SX Function.
 
     x: (2,) ``(X2, P2)``, or (3,) ``(X2, P2, UA2)`` when ``augmented`` (``dUA2/dt = 0``,
     so UA2 is carried over unchanged and ``p[UA2]`` is ignored); u: (2,) ``(P100, F200)``;
     p: (19,) in ``plant.PARAM_NAMES`` order.
     """
-    nx = 3 if augmented else 2
-    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", plant.NU), ca.SX.sym("p", plant.N_PARAMS)
-    p_list = [p[i] for i in range(plant.N_PARAMS)]
-    if augmented:
-        p_list[UA2_INDEX] = x[2]
-    x_next = plant.rk4_step([x[0], x[1]], [u[0], u[1]], p_list, Ts)
-    if augmented:
-        x_next = (*x_next, x[2])
-    return ca.Function("f", [x, u, p], [ca.vertcat(*x_next)], ["x", "u", "p"], ["x_next"])
+    return class_map(plant.PLANT, Ts, ("UA2",) if augmented else ())
 
 
 def jacobian_function(f: ca.Function) -> ca.Function:
@@ -56,8 +86,9 @@ def jacobian_function(f: ca.Function) -> ca.Function:
     return ca.Function("F", [x, u, p], [ca.jacobian(f(x, u, p), x)], ["x", "u", "p"], ["F"])
 
 
-def ekf_step_function(f: ca.Function, H: np.ndarray) -> ca.Function:
-    """One EKF step of the map ``f(x, u, p)`` with the linear output ``y = H x + v``.
+def ekf_step_function(f: ca.Function, H: np.ndarray | ca.Function) -> ca.Function:
+    """One EKF step of the map ``f(x, u, p)`` with the output ``y = H x + v`` (H a matrix)
+    or ``y = h(x, u, p) + v`` (H a Function ``h``, linearised at x_hat[k|k-1]).
 
     Inputs: ``x`` (nx,) = x_hat[k|k-1], ``P`` (nx, nx) = P[k|k-1], ``u`` (nu,), ``y`` (ny,),
     ``p`` (np,), ``Q`` (nx, nx), ``R`` (ny, ny). Outputs: ``x_post``, ``P_post`` (x_hat[k|k],
@@ -66,15 +97,21 @@ def ekf_step_function(f: ca.Function, H: np.ndarray) -> ca.Function:
     and read them in either memory order.
     """
     nx, nu, n_p = f.size1_in(0), f.size1_in(1), f.size1_in(2)
-    H = ca.DM(np.atleast_2d(np.asarray(H, dtype=np.float64)))
-    ny = H.shape[0]
     x, P = ca.SX.sym("x", nx), ca.SX.sym("P", nx, nx)
-    u, y, p = ca.SX.sym("u", nu), ca.SX.sym("y", ny), ca.SX.sym("p", n_p)
+    u, p = ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
+    if isinstance(H, ca.Function):
+        y_pred = H(x, u, p)
+        H = ca.jacobian(y_pred, x)
+    else:
+        H = ca.DM(np.atleast_2d(np.asarray(H, dtype=np.float64)))
+        y_pred = H @ x
+    ny = H.shape[0]
+    y = ca.SX.sym("y", ny)
     Q, R = ca.SX.sym("Q", nx, nx), ca.SX.sym("R", ny, ny)
     # Update with y[k].
     S = H @ P @ H.T + R
     K = P @ H.T @ ca.inv(S)
-    x_post = x + K @ (y - H @ x)
+    x_post = x + K @ (y - y_pred)
     I_KH = ca.SX.eye(nx) - K @ H
     P_post = I_KH @ P @ I_KH.T + K @ R @ K.T
     P_post = 0.5 * (P_post + P_post.T)
@@ -120,17 +157,42 @@ def jit(fun: ca.Function) -> ca.Function:
 
 
 @functools.cache
-def evaporator_functions(Ts: float, augmented: bool) -> tuple[ca.Function, ca.Function]:
-    """(f, F) of the evaporator, cached per process by (Ts, augmented)."""
-    f = evaporator_map(Ts, augmented)
-    return f, jacobian_function(f)
+def _functions(name: str, fingerprint: str, Ts: float, augment: tuple[str, ...]):
+    pc = registry.load(name) if name in registry.BUILTIN else _LOADED[fingerprint]
+    f, h = class_map(pc, Ts, augment), class_output(pc, augment)
+    return f, jacobian_function(f), h
+
+
+_LOADED: dict[str, PlantClass] = {}  # classes from files, by fingerprint (a compile cache)
+
+
+def class_functions(pc: PlantClass, Ts: float, augment: tuple[str, ...] = ()
+                    ) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """(f, F, h) of a class: its map, the map's Jacobian and its output, cached per process
+    by the class's fingerprint, Ts and the augmented parameters."""
+    _LOADED.setdefault(pc.fingerprint, pc)
+    return _functions(pc.name, pc.fingerprint, float(Ts), tuple(augment))
 
 
 @functools.cache
+def _compiled(name: str, fingerprint: str, Ts: float, augment: tuple[str, ...]) -> ca.Function:
+    f, _, h = _functions(name, fingerprint, Ts, augment)
+    return jit(ekf_step_function(f, h))
+
+
+def compiled_class_step(pc: PlantClass, Ts: float, augment: tuple[str, ...] = ()
+                        ) -> ca.Function:
+    """A class's EKF step Function, jit-compiled once per process and key."""
+    _LOADED.setdefault(pc.fingerprint, pc)
+    return _compiled(pc.name, pc.fingerprint, float(Ts), tuple(augment))
+
+
+def evaporator_functions(Ts: float, augmented: bool) -> tuple[ca.Function, ca.Function]:
+    """(f, F) of the evaporator, cached per process by (Ts, augmented)."""
+    f, F, _ = class_functions(plant.PLANT, Ts, ("UA2",) if augmented else ())
+    return f, F
+
+
 def compiled_step(Ts: float, augmented: bool) -> ca.Function:
     """The evaporator's EKF step Function, jit-compiled once per process and key."""
-    f, _ = evaporator_functions(Ts, augmented)
-    nx = f.size1_in(0)
-    H = np.zeros((1, nx))
-    H[0, 1] = 1.0  # y = P2 + v
-    return jit(ekf_step_function(f, H))
+    return compiled_class_step(plant.PLANT, Ts, ("UA2",) if augmented else ())

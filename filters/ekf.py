@@ -1,9 +1,15 @@
-"""Extended Kalman filters of SPEC 2: ``ekf`` (O-EKF / N-EKF) and ``ekf_augmented`` (E-EKF).
+"""Extended Kalman filters of SPEC 2: ``ekf`` (O-EKF / N-EKF) and ``ekf_augmented`` (E-EKF),
+for any plant class (SPEC 11; the evaporator by default).
 
 At each sample k the filter updates its prior ``x_hat[k|k-1]``, ``P[k|k-1]`` with ``y[k]``
-(Joseph form, kept symmetric), returns ``x_hat[k|k]`` and ``sqrt(diag P[k|k])``, then
-predicts ``x_hat[k+1|k] = RK4(x_hat[k|k], u[k])``, ``P[k+1|k] = F P[k|k] F' + Q`` with
-``F = d RK4 / dx`` from CasADi.
+(Joseph form, kept symmetric; ``H = dh/dx`` at the prior), returns ``x_hat[k|k]`` and
+``sqrt(diag P[k|k])``, then predicts ``x_hat[k+1|k] = RK4(x_hat[k|k], u[k])``,
+``P[k+1|k] = F P[k|k] F' + Q`` with ``F = d RK4 / dx`` from CasADi. The class gives the map,
+``h``, ``Q``, ``R``, ``P0``, ``x_hat[0|-1] = x_s`` and the augmented EKF's parameters
+(``augment``: each carried as a constant state from its nominal value, with its initial
+variance and no process noise). :func:`every_parameter_augment` augments every parameter
+that has a spread, with its prior's variance: a reference for a class whose ``augment``
+names only some.
 
 Two engines give the same numbers (tested to 1e-9):
 
@@ -26,10 +32,12 @@ from filterpy.kalman import ExtendedKalmanFilter
 from filters import casadi_model
 from filters.base import Estimate
 from plants import evaporator as plant
+from plants import registry
+from plants.declaration import PlantClass
 
 ENGINES = ("casadi", "filterpy")
-P0_DIAG = (0.1, 0.1)  # initial covariance of (X2, P2)
-UA2_P0 = 1.0  # initial variance of UA2 in the augmented EKF
+P0_DIAG = plant.PLANT.P0  # initial covariance of (X2, P2)
+UA2_P0 = plant.PLANT.augment["UA2"]  # initial variance of UA2 in the augmented EKF
 H_EVAP = np.array([[0.0, 1.0]])  # y = P2 + v
 
 
@@ -46,16 +54,25 @@ def as_vector(v, n: int, what: str) -> np.ndarray:
     return a
 
 
-def param_array(params: np.ndarray | Sequence[float] | dict | None) -> np.ndarray:
-    """The (19,) parameter vector from a name->value dict (missing names nominal), a
-    (19,) array in ``plant.PARAM_NAMES`` order, or None (nominal); ``ValueError`` if bad."""
+def param_array(params: np.ndarray | Sequence[float] | dict | None,
+                pc: PlantClass = plant.PLANT) -> np.ndarray:
+    """The class's parameter vector from a name->value dict (missing names nominal), an
+    array in its ``param_names`` order, or None (nominal); ``ValueError`` if bad (values
+    must be > 0 where the nominal value is)."""
     if params is None or isinstance(params, dict):
-        return plant.param_vector(params)
-    p = as_vector(params, plant.N_PARAMS, "params")
-    if (p <= 0).any():
-        bad = [name for name, v in zip(plant.PARAM_NAMES, p, strict=True) if v <= 0]
+        return pc.param_vector(params)
+    p = as_vector(params, len(pc.params), "params")
+    positive = np.array(pc.nominal) > 0
+    if (p[positive] <= 0).any():
+        bad = [name for name, v, pos in zip(pc.param_names, p, positive, strict=True)
+               if pos and v <= 0]
         raise ValueError(f"parameters must be > 0: {', '.join(bad)}")
     return p
+
+
+def every_parameter_augment(pc: PlantClass) -> dict[str, float]:
+    """Every parameter with a spread, with its prior's variance ``(spread nominal)^2 / 3``."""
+    return {p.name: (p.spread * p.nominal) ** 2 / 3.0 for p in pc.params if p.spread > 0}
 
 
 class _FilterpyEKF(ExtendedKalmanFilter):
@@ -79,11 +96,17 @@ class _KalmanStep:
     name = "ekf"
 
     def _setup(self, *, f: ca.Function, step_fn: ca.Function | None, p: np.ndarray,
-               H: np.ndarray, Q: np.ndarray, R: np.ndarray, P0: np.ndarray, x0: np.ndarray,
-               engine: str, n_out: int) -> None:
+               H: np.ndarray | ca.Function, Q: np.ndarray, R: np.ndarray, P0: np.ndarray,
+               x0: np.ndarray, engine: str, n_out: int) -> None:
         if engine not in ENGINES:
             raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
         self.engine = engine
+        self._h = H if isinstance(H, ca.Function) else None
+        if self._h is not None:
+            xs = ca.SX.sym("x", f.size1_in(0))
+            us, ps = ca.SX.sym("u", f.size1_in(1)), ca.SX.sym("p", f.size1_in(2))
+            self._Hj = ca.Function("H", [xs, us, ps], [ca.jacobian(self._h(xs, us, ps), xs)])
+            H = np.zeros((self._h.size1_out(0), f.size1_in(0)))  # unused: h is nonlinear
         self.nx, self.nu, self.ny = f.size1_in(0), f.size1_in(1), int(np.shape(H)[0])
         self.n_out = n_out
         self._f = f
@@ -209,11 +232,17 @@ class _KalmanStep:
         return est
 
     def _filterpy_step(self, u: np.ndarray, y: np.ndarray) -> None:
-        kf, H = self._kf, self._H
+        kf = self._kf
         np.copyto(self._x, kf.x.ravel())  # the prior, to restore on failure
         np.copyto(self._P, kf.P)
+        if self._h is None:
+            H = self._H
+            HJacobian, Hx = (lambda x: H), (lambda x: H @ x)
+        else:  # the class's output, linearised at the prior
+            HJacobian = lambda x: np.asarray(self._Hj(x.ravel(), u, self._p))  # noqa: E731
+            Hx = lambda x: np.asarray(self._h(x.ravel(), u, self._p)).reshape(-1, 1)  # noqa: E731
         with np.errstate(all="ignore"):  # non-finite results are detected by the caller
-            kf.update(y.reshape(-1, 1), HJacobian=lambda x: H, Hx=lambda x: H @ x)
+            kf.update(y.reshape(-1, 1), HJacobian=HJacobian, Hx=Hx)
             np.copyto(self._x_post, kf.x.ravel())
             np.copyto(self._P_post, kf.P)
             kf.F = np.asarray(self._F(kf.x.ravel(), u, self._p))
@@ -222,25 +251,40 @@ class _KalmanStep:
             np.copyto(self._P_next, kf.P)
 
 
+def _class_setup(self: _KalmanStep, pc: PlantClass, params, Ts, engine: str,
+                 augment: dict[str, float], theta0: Sequence[float] | None) -> None:
+    """Set a filter of class ``pc`` up: its map with ``augment`` (name -> initial variance)
+    carried as constant states from ``theta0`` (default nominal)."""
+    Ts = _check_Ts(pc.Ts if Ts is None else Ts)
+    names = tuple(augment)
+    f, _, h = casadi_model.class_functions(pc, Ts, names)
+    step_fn = casadi_model.compiled_class_step(pc, Ts, names) if engine == "casadi" else None
+    self.plant = pc
+    self.params = param_array(params, pc)
+    self.augmented = names
+    if theta0 is None:
+        theta0 = [pc.nominal[pc.param_names.index(n)] for n in names]
+    theta0 = as_vector(theta0, len(names), "augmented initial values")
+    self._setup(f=f, step_fn=step_fn, p=self.params, H=h,
+                Q=np.diag([*pc.Q, *([0.0] * len(names))]), R=np.diag(pc.R),
+                P0=np.diag([*pc.P0, *augment.values()]), x0=[*pc.x_s, *theta0],
+                engine=engine, n_out=pc.nx)
+
+
 class EKF(_KalmanStep):
     """The ``ekf`` backend: with an instance's true parameters the O-EKF, with nominal
     parameters (``params=None``) the N-EKF.
 
-    params: dict name->value (missing names nominal), (19,) array in ``plant.PARAM_NAMES``
-    order, or None. Q = diag(0.5, 0.5), R = 2, P0 = diag(0.1, 0.1), x_hat[0|-1] = x_s.
+    params: dict name->value (missing names nominal), array in the class's ``param_names``
+    order, or None. ``plant``: the class (default the evaporator: Q = diag(0.5, 0.5),
+    R = 2, P0 = diag(0.1, 0.1), x_hat[0|-1] = x_s); Ts the class's by default.
     """
 
     name = "ekf"
 
-    def __init__(self, params: np.ndarray | dict | None = None, *, Ts: float = plant.TS,
-                 engine: str = "casadi"):
-        Ts = _check_Ts(Ts)
-        f, _ = casadi_model.evaporator_functions(Ts, False)
-        step_fn = casadi_model.compiled_step(Ts, False) if engine == "casadi" else None
-        self.params = param_array(params)
-        self._setup(f=f, step_fn=step_fn, p=self.params, H=H_EVAP, Q=np.diag(plant.Q_DIAG),
-                    R=[[plant.R_VAR]], P0=np.diag(P0_DIAG), x0=plant.X_S, engine=engine,
-                    n_out=plant.NX)
+    def __init__(self, params: np.ndarray | dict | None = None, *, Ts: float | None = None,
+                 engine: str = "casadi", plant: str | PlantClass | None = None):
+        _class_setup(self, registry.load(plant), params, Ts, engine, {}, None)
 
     @classmethod
     def from_model(cls, f: ca.Function, *, H, Q, R, P0, x0, p=(), engine: str = "casadi",
@@ -259,38 +303,62 @@ class EKF(_KalmanStep):
 
 
 class AugmentedEKF(_KalmanStep):
-    """The ``ekf_augmented`` backend (E-EKF): state ``(X2, P2, UA2)`` with ``dUA2/dt = 0``.
+    """The ``ekf_augmented`` backend (E-EKF): the class's state, then the parameters of its
+    ``augment`` as constant states (the evaporator: ``(X2, P2, UA2)`` with ``dUA2/dt = 0``,
+    Q = diag(0.5, 0.5, 0), R = 2, P0 = diag(0.1, 0.1, 1), x_hat[0|-1] = (x_s, ua2_0) with
+    ``ua2_0`` nominal 6.84 by default).
 
-    params: the 18 other parameters as for :class:`EKF` (a UA2 value there is ignored: UA2
-    is estimated). Q = diag(0.5, 0.5, 0), R = 2, P0 = diag(0.1, 0.1, 1),
-    x_hat[0|-1] = (x_s, ua2_0) with ``ua2_0`` nominal 6.84 by default.
-    The estimate's ``x_hat`` is (X2, P2); :attr:`ua2_hat` and :attr:`ua2_std` give UA2.
+    params: the other parameters as for :class:`EKF` (the augmented ones' values there are
+    ignored: they are estimated). ``augment``: name -> initial variance, the class's by
+    default (:func:`every_parameter_augment` for all). ``theta0``: their initial values
+    (default nominal; for the evaporator also ``ua2_0``). The estimate's ``x_hat`` is the
+    class's state; :attr:`theta_hat` and :attr:`theta_std` give the parameters
+    (:attr:`ua2_hat`, :attr:`ua2_std` the evaporator's UA2).
     """
 
     name = "ekf_augmented"
 
-    def __init__(self, params: np.ndarray | dict | None = None, *, Ts: float = plant.TS,
-                 engine: str = "casadi",
-                 ua2_0: float = plant.NOMINAL[casadi_model.UA2_INDEX]):
-        Ts = _check_Ts(Ts)
-        ua2_0 = float(as_vector([ua2_0], 1, "ua2_0")[0])
-        f, _ = casadi_model.evaporator_functions(Ts, True)
-        step_fn = casadi_model.compiled_step(Ts, True) if engine == "casadi" else None
-        self.params = param_array(params)
-        self._setup(f=f, step_fn=step_fn, p=self.params, H=np.array([[0.0, 1.0, 0.0]]),
-                    Q=np.diag([*plant.Q_DIAG, 0.0]), R=[[plant.R_VAR]],
-                    P0=np.diag([*P0_DIAG, UA2_P0]), x0=[*plant.X_S, ua2_0], engine=engine,
-                    n_out=plant.NX)
+    def __init__(self, params: np.ndarray | dict | None = None, *, Ts: float | None = None,
+                 engine: str = "casadi", ua2_0: float | None = None,
+                 plant: str | PlantClass | None = None, augment: dict | None = None,
+                 theta0: Sequence[float] | None = None):
+        pc = registry.load(plant)
+        augment = dict(pc.augment if augment is None else augment)
+        if ua2_0 is not None:
+            if "UA2" not in augment:
+                raise ValueError("ua2_0 is the evaporator's UA2; this filter does not "
+                                 "augment UA2")
+            ua2_0 = float(as_vector([ua2_0], 1, "ua2_0")[0])
+            theta0 = [ua2_0 if n == "UA2" else pc.nominal[pc.param_names.index(n)]
+                      for n in augment]
+        for n, var in augment.items():
+            if n not in pc.param_names:
+                raise ValueError(f"augment: unknown parameter {n!r}; known: "
+                                 f"{', '.join(pc.param_names)}")
+            if not (np.isfinite(var) and var > 0):
+                raise ValueError(f"augment: the initial variance of {n!r} must be > 0")
+        _class_setup(self, pc, params, Ts, engine, augment, theta0)
+
+    @property
+    def theta_hat(self) -> dict[str, float]:
+        """The augmented parameters' estimates [k|k] of the last step (NaN before it)."""
+        return {n: float(self._post[self.plant.nx + k]) for k, n in enumerate(self.augmented)}
+
+    @property
+    def theta_std(self) -> dict[str, float]:
+        """Their standard deviations [k|k] (NaN before the first step)."""
+        d = np.diag(self.P_post)
+        return {n: float(np.sqrt(d[self.plant.nx + k])) for k, n in enumerate(self.augmented)}
 
     @property
     def ua2_hat(self) -> float:
         """UA2[k|k] of the last step (NaN before the first step)."""
-        return float(self._post[2])
+        return self.theta_hat["UA2"]
 
     @property
     def ua2_std(self) -> float:
         """Standard deviation of UA2[k|k] of the last step (NaN before the first step)."""
-        return float(np.sqrt(self.P_post[2, 2]))
+        return self.theta_std["UA2"]
 
 
 def _check_Ts(Ts) -> float:

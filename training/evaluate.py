@@ -1,7 +1,14 @@
-"""Run estimator backends on an experiment set and score them (SPEC 5).
+"""Run estimator backends on an experiment set and score them (SPEC 5), for any plant class.
 
     python -m training.evaluate --test-set test.npz --out results/ \
         [--model models/meta_filter.pt] [--backends meta_filter,ekf_oracle,...]
+    python -m training.evaluate --test-set runs/qt.npz --out runs/qt_eval \
+        --backends ekf_oracle,ekf_augmented,ekf_augmented_all,ekf_nominal
+
+The set's class is the one it names (``plant``); a set without one is read as ``--plant``
+(default the evaporator). The EKFs follow the class; ``ekf_augmented_all`` augments every
+parameter that has a spread (from nominal, with its prior's variance), a reference beside
+the class's own ``ekf_augmented``. The particle filters are the evaporator's only.
 
 Every backend is a :class:`filters.base.StreamingFilter`, the very object the
 service keeps per session, fed one sample at a time exactly as the service feeds it: for
@@ -9,7 +16,7 @@ each instance ``reset()``, then ``est = f.step(u[k], y[k])`` for k = 0..T-1. Onl
 ``step`` call is timed (CPU time of this process by default, ``time.process_time_ns``), so
 ``ms_per_step`` is the cost of the estimator call alone.
 
-Writes ``metrics.json``, ``estimates.npz`` (NAME -> x_hat (N,T,2), NAME_std -> (N,T,2)),
+Writes ``metrics.json``, ``estimates.npz`` (NAME -> x_hat (N,T,nx), NAME_std -> (N,T,nx)),
 ``timings.npz`` (NAME -> ms per step (N,T)), ``report.md`` and PNG figures
 (:mod:`training.report`). :func:`evaluate` does the same from Python.
 
@@ -37,11 +44,21 @@ import torch
 from tqdm import tqdm
 
 from filters.base import StreamingFilter
-from plants import evaporator as plant
+from plants import registry
+from plants.declaration import PlantClass
 from training.io import load_experiments
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "meta_filter.pt"
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = REPO / "models" / "meta_filter.pt"
 DEFAULT_BACKENDS = ("meta_filter", "ekf_oracle", "ekf_augmented", "ekf_nominal")
+CLASS_BACKENDS = ("ekf_augmented_all",)  # the default's, for classes other than the evaporator
+
+
+def default_model(pc: PlantClass) -> Path:
+    """The shipped model of a class: the evaporator's ``models/meta_filter.pt``, another
+    built-in class's ``checkpoints/<name>/meta_filter.pt`` (its training run's export)."""
+    return DEFAULT_MODEL if pc.name == "evaporator" else REPO / "checkpoints" / pc.name / \
+        "meta_filter.pt"
 COVERAGE_Z = 1.96  # two-sided 95% interval of a Gaussian
 SPLIT_K = (50, 500)  # RMSE before/after these samples (the paper's ~50 s transient; n_ctx)
 LATE_K = 200  # RMSE before/after: how much the filter keeps identifying the plant late
@@ -54,12 +71,19 @@ class Options:
     model_path: Path = DEFAULT_MODEL
     pf_particles: int = 20000
     seed: int = 0  # seeds class_pf
-    Ts: float = plant.TS  # the set's sampling time [s]; only the EKFs accept another one
+    Ts: float | None = None  # the set's sampling time [s]; only the EKFs accept another one
+    plant: PlantClass = registry.builtin("evaporator")
 
 
 def _needs_nominal_Ts(name: str, opt: Options) -> None:
-    if opt.Ts != plant.TS:
-        raise ValueError(f"{name} is defined for Ts = {plant.TS} s; the set has Ts = {opt.Ts} s")
+    if opt.Ts is not None and opt.Ts != opt.plant.Ts:
+        raise ValueError(f"{name} is defined for Ts = {opt.plant.Ts} s; the set has "
+                         f"Ts = {opt.Ts} s")
+
+
+def _evaporator_only(name: str, opt: Options) -> None:
+    if opt.plant.name != "evaporator":
+        raise ValueError(f"{name} is written for the evaporator only, not {opt.plant.name!r}")
 
 
 @functools.lru_cache(maxsize=2)
@@ -89,22 +113,33 @@ def _meta_filter_full_window(params: np.ndarray, opt: Options) -> StreamingFilte
 def _ekf_oracle(params: np.ndarray, opt: Options) -> StreamingFilter:
     from filters.ekf import EKF
 
-    return EKF(params, Ts=opt.Ts)
+    return EKF(params, Ts=opt.Ts, plant=opt.plant)
 
 
 def _ekf_augmented(params: np.ndarray, opt: Options) -> StreamingFilter:
     from filters.ekf import AugmentedEKF
 
-    return AugmentedEKF(params, Ts=opt.Ts)  # UA2 is estimated (starts at nominal), the rest given
+    # the class's augment estimated (from nominal), the other parameters given
+    return AugmentedEKF(params, Ts=opt.Ts, plant=opt.plant)
+
+
+def _ekf_augmented_all(params: np.ndarray, opt: Options) -> StreamingFilter:
+    from filters.ekf import AugmentedEKF, every_parameter_augment
+
+    # every parameter with a spread estimated, from nominal: knows the class, not the plant
+    return AugmentedEKF(None, Ts=opt.Ts, plant=opt.plant,
+                        augment=every_parameter_augment(opt.plant))
 
 
 def _ekf_nominal(params: np.ndarray, opt: Options) -> StreamingFilter:
     from filters.ekf import EKF
 
-    return EKF(None, Ts=opt.Ts)  # nominal parameters: what a user without a model has
+    # nominal parameters: what a user without a model has
+    return EKF(None, Ts=opt.Ts, plant=opt.plant)
 
 
 def _class_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
+    _evaporator_only("class_pf", opt)
     _needs_nominal_Ts("class_pf", opt)
     from training.class_pf import ClassParticleFilter
 
@@ -112,6 +147,7 @@ def _class_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
 
 
 def _class_ekf_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
+    _evaporator_only("class_ekf_pf", opt)
     _needs_nominal_Ts("class_ekf_pf", opt)
     from training.class_pf import ClassEKFParticleFilter
 
@@ -124,6 +160,7 @@ BACKENDS: dict[str, Callable[[np.ndarray, Options], StreamingFilter]] = {
     "meta_filter_full_window": _meta_filter_full_window,
     "ekf_oracle": _ekf_oracle,
     "ekf_augmented": _ekf_augmented,
+    "ekf_augmented_all": _ekf_augmented_all,
     "ekf_nominal": _ekf_nominal,
     "class_pf": _class_pf,
     "class_ekf_pf": _class_ekf_pf,
@@ -133,7 +170,7 @@ CLOCKS = {"process": time.process_time_ns, "perf": time.perf_counter_ns}
 
 @dataclass
 class Run:
-    """One backend over the set: x_hat, x_std (n,T,2) (x_std None if not given), ms (n,T)."""
+    """One backend over the set: x_hat, x_std (n,T,nx) (x_std None if not given), ms (n,T)."""
 
     x_hat: np.ndarray
     x_std: np.ndarray | None
@@ -152,8 +189,9 @@ def run_backend(name: str, make: Callable[[np.ndarray], StreamingFilter], data: 
                 clock: Callable[[], int] = time.process_time_ns, progress: bool = True) -> Run:
     """Stream every instance of ``data`` (validated experiment set) through ``make(params)``."""
     N, T = data["u"].shape[:2]
-    x_hat = np.full((N, T, plant.NX), np.nan)
-    x_std = np.full((N, T, plant.NX), np.nan)
+    nx = data["x"].shape[-1]
+    x_hat = np.full((N, T, nx), np.nan)
+    x_std = np.full((N, T, nx), np.nan)
     ns = np.zeros((N, T), dtype=np.int64)
     failed: list[int] = []
     has_std = True
@@ -191,12 +229,26 @@ def _per_state(v: np.ndarray) -> list[float | None]:
 
 
 def _rmse(err: np.ndarray) -> list[float | None]:
-    """err (n, t, 2) -> per-state RMSE over instances and samples."""
+    """err (n, t, nx) -> per-state RMSE over instances and samples."""
     return _per_state(np.sqrt(np.mean(err**2, axis=(0, 1))))
 
 
-def backend_metrics(data: dict, run: Run) -> dict:
+def unphysical(pc: PlantClass, x_hat: np.ndarray) -> int:
+    """How many estimates (samples x states) lie outside their state's physical range (SPEC
+    1.6: the evaporator's 0 < X2 <= 100, P2 > 0; NaN counts)."""
+    inside = np.isfinite(x_hat)
+    for i, v in enumerate(pc.states):
+        with np.errstate(invalid="ignore"):
+            if v.low is not None:
+                inside[..., i] &= x_hat[..., i] > v.low
+            if v.high is not None:
+                inside[..., i] &= x_hat[..., i] <= v.high
+    return int((~inside.all(axis=-1)).sum())
+
+
+def backend_metrics(data: dict, run: Run, pc: PlantClass | None = None) -> dict:
     """The SPEC 5 metrics of one backend (instances that failed are left out)."""
+    pc = pc or registry.load(str(data.get("plant", registry.DEFAULT)))
     T = data["u"].shape[1]
     ok = np.setdiff1d(np.arange(data["u"].shape[0]), run.failed)
     x_hat = run.x_hat[ok]
@@ -206,9 +258,8 @@ def backend_metrics(data: dict, run: Run) -> dict:
         "mae": {t: _per_state(np.mean(np.abs(e), axis=(0, 1))) for t, e in err.items()},
         f"rmse_first{SPLIT_K[0]}": {t: _rmse(e[:, :SPLIT_K[0]]) for t, e in err.items()},
         f"rmse_after{SPLIT_K[0]}": {t: _rmse(e[:, SPLIT_K[0]:]) for t, e in err.items()},
-        # estimates no plant can have (SPEC 1.6): 0 < X2 <= 100, P2 > 0 (NaN counts)
-        "n_unphysical": int((~((x_hat[..., 0] > 0) & (x_hat[..., 0] <= 100)
-                               & (x_hat[..., 1] > 0))).sum()),
+        # samples whose estimate no plant can have (SPEC 1.6; NaN counts)
+        "n_unphysical": unphysical(pc, x_hat),
     }
     if LATE_K < T:
         m[f"rmse_first{LATE_K}"] = {t: _rmse(e[:, :LATE_K]) for t, e in err.items()}
@@ -259,12 +310,18 @@ def _parse_instances(text: str | None, N: int) -> tuple[int, int]:
 
 
 def evaluate(test_set_path: str | os.PathLike, out_dir: str | os.PathLike,
-             backends: list[str] | tuple[str, ...] = DEFAULT_BACKENDS,
+             backends: list[str] | tuple[str, ...] | None = None,
              model_path: str | os.PathLike | None = None, instances: str | None = None,
              threads: int = 1, pf_particles: int = 20000, seed: int = 0,
              clock: str = "process", figures: bool = True, progress: bool = True,
-             command: str | None = None) -> dict:
+             command: str | None = None, plant: str | PlantClass | None = None) -> dict:
     """Run ``backends`` on the set, write the outputs into ``out_dir``, return metrics.
+
+    ``backends``: default :data:`DEFAULT_BACKENDS`, and for a class other than the
+    evaporator also :data:`CLASS_BACKENDS`. ``plant``: the class of a set that names none
+    (a set that names one must name this one). ``model_path``: default the class's shipped
+    model (:func:`default_model`); a model whose ``meta.json`` names another class, or
+    another fingerprint of it, is refused.
 
     ``instances``: ``"I0:I1"`` for a subset. ``threads``: torch intra-op threads.
     ``clock``: ``"process"`` (CPU time) or ``"perf"`` (wall time) around each step.
@@ -272,18 +329,24 @@ def evaluate(test_set_path: str | os.PathLike, out_dir: str | os.PathLike,
     a ``Ts`` other than 1 s for meta_filter or class_pf (the EKFs take any ``Ts``), and
     ``FileNotFoundError`` for a missing model.
     """
+    full = load_experiments(test_set_path, plant)
+    pc = registry.load(plant if plant is not None else str(full["plant"]))
+    if backends is None:
+        backends = DEFAULT_BACKENDS + (CLASS_BACKENDS if pc.name != "evaporator" else ())
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:
         raise ValueError(f"unknown backend(s) {unknown}; known: {', '.join(BACKENDS)}")
     if clock not in CLOCKS:
         raise ValueError(f"clock must be one of {list(CLOCKS)}, got {clock!r}")
-    model_path = Path(model_path) if model_path else DEFAULT_MODEL
-    if "meta_filter" in backends and not model_path.is_file():
+    model_path = Path(model_path) if model_path else default_model(pc)
+    uses_model = [b for b in backends if b.startswith("meta_filter")]
+    if uses_model and not model_path.is_file():
         raise FileNotFoundError(
             f"meta_filter model not found: {model_path}; pass --model, or run only the "
             f"EKFs with --backends ekf_oracle,ekf_augmented,ekf_nominal")
-    full = load_experiments(test_set_path)
-    opt = Options(model_path, pf_particles, seed, float(full["Ts"]))
+    if uses_model:
+        check_model_class(model_path, pc)
+    opt = Options(model_path, pf_particles, seed, float(full["Ts"]), pc)
     i0, i1 = _parse_instances(instances, full["u"].shape[0])
     data = {k: (v[i0:i1] if k in ("u", "y", "x", "x_noiseless", "params") else v)
             for k, v in full.items()}
@@ -299,14 +362,16 @@ def evaluate(test_set_path: str | os.PathLike, out_dir: str | os.PathLike,
 
     N, T = data["u"].shape[:2]
     metrics = {
-        "test_set": os.fspath(test_set_path), "n": N, "T": T, "Ts": float(data["Ts"]),
+        "test_set": os.fspath(test_set_path), "plant": pc.name,
+        "plant_fingerprint": pc.fingerprint, "state_names": list(pc.state_names),
+        "n": N, "T": T, "Ts": float(data["Ts"]),
         "instances": [i0, i1],
-        "model": os.fspath(opt.model_path) if "meta_filter" in backends else None,
+        "model": os.fspath(opt.model_path) if uses_model else None,
         "clock": {"process": "time.process_time_ns (CPU)",
                   "perf": "time.perf_counter_ns (wall)"}[clock],
         "command": command, "machine": machine_info(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "backends": {b: backend_metrics(data, r) for b, r in runs.items()},
+        "backends": {b: backend_metrics(data, r, pc) for b, r in runs.items()},
     }
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -321,6 +386,22 @@ def evaluate(test_set_path: str | os.PathLike, out_dir: str | os.PathLike,
     return metrics
 
 
+def check_model_class(model_path: Path, pc: PlantClass) -> None:
+    """``ValueError`` unless the model at ``model_path`` serves ``pc`` as declared today (a
+    model from before plant classes, without ``plant`` in its meta.json, is the
+    evaporator's)."""
+    from training.export import read_meta
+
+    rec = read_meta(model_path).get("plant") or {"name": "evaporator"}
+    if rec["name"] != pc.name:
+        raise ValueError(f"{model_path} is a model of the class {rec['name']!r}, not "
+                         f"{pc.name!r}")
+    if rec.get("fingerprint", pc.fingerprint) != pc.fingerprint:
+        raise ValueError(f"{model_path} was trained on the class {pc.name!r} with fingerprint "
+                         f"{rec['fingerprint']}; its declaration has changed since "
+                         f"(fingerprint {pc.fingerprint})")
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
         prog="python -m training.evaluate",
@@ -332,13 +413,21 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--test-set", required=True, help="experiment set (.npz, SPEC 4)")
     parser.add_argument("--out", required=True, help="output folder (created; files overwritten)")
     parser.add_argument("--model", default=None,
-                        help=f"meta-filter TorchScript model (default {DEFAULT_MODEL}); "
-                             "only read when meta_filter runs")
-    parser.add_argument("--backends", default=",".join(DEFAULT_BACKENDS),
+                        help="meta-filter TorchScript model (default: the shipped model of "
+                             f"the set's class, the evaporator's {DEFAULT_MODEL}); only read "
+                             "when meta_filter runs")
+    parser.add_argument("--plant", default=None,
+                        help="the class of a set that names none (a built-in name or a "
+                             "plant-class file; default evaporator); a set that names its "
+                             "class must name this one")
+    parser.add_argument("--backends", default=None,
                         help="comma-separated subset of " + ", ".join(BACKENDS) + " (default "
-                             + ",".join(DEFAULT_BACKENDS) + "). ekf_oracle: EKF with each "
-                             "instance's parameters; ekf_augmented: EKF estimating UA2, other "
-                             "parameters given; ekf_nominal: EKF with nominal parameters; "
+                             + ",".join(DEFAULT_BACKENDS) + ", and for other classes "
+                             + ",".join(CLASS_BACKENDS) + "). ekf_oracle: EKF with each "
+                             "instance's parameters; ekf_augmented: EKF estimating the "
+                             "class's augment (the evaporator: UA2), other parameters given; "
+                             "ekf_augmented_all: EKF estimating every parameter with a "
+                             "spread, from nominal; ekf_nominal: EKF with nominal parameters; "
                              "class_pf: particle filter over the class prior (slow); "
                              "class_ekf_pf: particles over the parameters, each with an EKF "
                              "of the state (Rao-Blackwellised, about 12 ms a step at 20000)")
@@ -356,14 +445,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    backends = (None if args.backends is None
+                else [b.strip() for b in args.backends.split(",") if b.strip()])
     command = "python -m training.evaluate " + shlex.join(
         sys.argv[1:] if argv is None else argv)
     try:
         metrics = evaluate(args.test_set, args.out, backends, args.model, args.instances,
                            args.threads, args.pf_particles, args.seed, args.clock,
                            figures=not args.no_figures, progress=not args.quiet,
-                           command=command)
+                           command=command, plant=args.plant)
     except (ValueError, FileNotFoundError) as e:
         parser.error(str(e))
     summary = {b: {"rmse_x": m["rmse"]["x"], "ms_per_step": m["ms_per_step"]["mean"]}

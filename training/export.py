@@ -5,7 +5,8 @@ The exported file needs nothing but ``torch.jit.load``: methods ``forward(w, gap
 start, after_gap)`` and ``step(w, cache, slots, pos, after_gap)`` (see
 :mod:`training.model`; the gap and bf16 arguments are optional), all on *raw*
 ``(u1, u2, y)`` samples, and ``meta.json`` with the
-configuration, normalisation constants, names, window scheme and training summary.
+configuration, normalisation constants, names, window scheme and training summary, and the
+plant class it serves (``plant``: name, fingerprint, names, units and ranges).
 """
 
 from __future__ import annotations
@@ -18,9 +19,16 @@ from pathlib import Path
 
 import torch
 
-from plants import evaporator as plant
+from plants import registry
+from plants.declaration import PlantClass
 from training.model import PRESETS, MetaFilter, ModelConfig, count_parameters
-from training.simulate import DEFAULT_PRIOR, MIXTURE_SLOW_AMPLITUDE, MIXTURE_SLOW_HOLD, ClassPrior
+from training.simulate import (
+    DEFAULT_PRIOR,
+    MIXTURE_SLOW_AMPLITUDE,
+    MIXTURE_SLOW_HOLD,
+    ClassPrior,
+    class_prior,
+)
 
 
 def window_scheme(cfg: ModelConfig) -> str:
@@ -41,39 +49,69 @@ def window_scheme(cfg: ModelConfig) -> str:
 
 
 def input_prior_record(prior: ClassPrior) -> dict:
-    """The training input prior, for ``meta.json``: its kind, options and mixture weights."""
+    """The training input prior, for ``meta.json``: its class, kind, options (amplitudes and
+    bands as fractions of the class's ``u_amplitude``, ``amplitude_units``) and mixture."""
     rec = dataclasses.asdict(prior)
+    rec["plant"] = prior.cls.name
+    rec["amplitude_units"] = "fraction of u_amplitude"
+    rec["u_amplitude"] = list(prior.cls.u_amplitude)
     if prior.inputs == "mixture":
         rec["mixture_slow_prbs"] = {"amplitude": list(MIXTURE_SLOW_AMPLITUDE),
                                     "hold": list(MIXTURE_SLOW_HOLD)}
     return rec
 
 
-def input_support(prior: dict | None) -> dict:
+def input_support(prior: dict | None, pc: PlantClass | None = None) -> dict:
     """The input range a prior covers, per channel: u_s +/- its widest level (every kind's
-    levels lie in u_s +/- band, the PRBS's at u_s +/- amplitude)."""
-    prior = prior or dataclasses.asdict(DEFAULT_PRIOR)
+    levels lie in u_s +/- band, the PRBS's at u_s +/- amplitude). A record without
+    ``amplitude_units`` (models before plant classes) gives them in the inputs' units."""
+    pc = pc or registry.load(registry.DEFAULT)
+    prior = prior or input_prior_record(DEFAULT_PRIOR)
     half = prior["prbs_amplitude"] if prior["inputs"] == "prbs" else max(
         prior["band"], prior["prbs_amplitude"])
-    return {"u_low": [u - half for u in plant.U_S], "u_high": [u + half for u in plant.U_S]}
+    relative = "amplitude_units" in prior
+    halves = [half * a if relative else half for a in pc.u_amplitude]
+    return {"u_low": [u - h for u, h in zip(pc.u_s, halves, strict=True)],
+            "u_high": [u + h for u, h in zip(pc.u_s, halves, strict=True)]}
 
 
-def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None) -> dict:
+def plant_record(pc: PlantClass) -> dict:
+    """The class a model serves, for ``meta.json``: the service refuses a model whose class
+    it does not have or whose fingerprint differs from its declaration's."""
+    var = lambda vs: [{"name": v.name, "unit": v.unit, "low": v.low, "high": v.high}  # noqa: E731
+                      for v in vs]
+    return {"name": pc.name, "fingerprint": pc.fingerprint, "Ts": pc.Ts,
+            "states": var(pc.states), "inputs": var(pc.inputs), "outputs": var(pc.outputs),
+            "u_s": list(pc.u_s), "u_amplitude": list(pc.u_amplitude)}
+
+
+def model_class(summary: dict | None) -> PlantClass:
+    """The class of a model from its training summary (the evaporator before classes)."""
+    cfg = (summary or {}).get("train_config") or {}
+    return registry.load(cfg.get("plant", registry.DEFAULT))
+
+
+def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None,
+               pc: PlantClass | None = None) -> dict:
     prior = (summary or {}).get("input_prior")
+    pc = pc or model_class(summary)
     return {
         "format": "evap-metafilter/1",
+        "plant": plant_record(pc),
         "config": cfg.to_dict(),
         "n_ctx": cfg.n_ctx,
-        "input_names": list(plant.INPUT_NAMES) + ["y_" + plant.OUTPUT_NAMES[0]],
-        "state_names": list(plant.STATE_NAMES),
+        "input_names": list(pc.input_names) + ["y_" + n for n in pc.output_names],
+        "state_names": list(pc.state_names),
         "normalisation": {
             "in_mean": model.in_mean.tolist(), "in_std": model.in_std.tolist(),
             "x_mean": model.x_mean.tolist(), "x_std": model.x_std.tolist(),
         },
-        "io": "forward(w: (B,T,3) raw u1,u2,y) -> (x_hat (B,T,2), x_std (B,T,2)) raw units",
+        "io": (f"forward(w: (B,T,{pc.nu + pc.ny}) raw {','.join(pc.input_names)},"
+               f"{','.join('y_' + n for n in pc.output_names)}) -> (x_hat (B,T,{pc.nx}), "
+               f"x_std (B,T,{pc.nx})) raw units"),
         "window_scheme": window_scheme(cfg),
         # What the model was trained on: inputs outside this range are flagged by the service.
-        "input_support": input_support(prior),
+        "input_support": input_support(prior, pc),
         "input_prior": prior,
         "physical_range": cfg.x_bounds,
         "training": summary or {},
@@ -81,13 +119,14 @@ def build_meta(model: MetaFilter, cfg: ModelConfig, summary: dict | None = None)
 
 
 def export(model: MetaFilter, cfg: ModelConfig, path: str | os.PathLike,
-           summary: dict | None = None) -> Path:
-    """Script ``model`` (on the CPU, eval mode) and write it atomically to ``path``."""
+           summary: dict | None = None, pc: PlantClass | None = None) -> Path:
+    """Script ``model`` (on the CPU, eval mode) and write it atomically to ``path``; its
+    class is ``pc`` (default: the one its training summary names, else the evaporator)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.to("cpu").eval()
     scripted = torch.jit.script(model)
-    meta = json.dumps(build_meta(model, cfg, summary), indent=1)
+    meta = json.dumps(build_meta(model, cfg, summary, pc), indent=1)
     with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
         tmp = Path(f.name)
     torch.jit.save(scripted, str(tmp), _extra_files={"meta.json": meta})
@@ -120,7 +159,8 @@ def default_normalisation() -> dict:
     mean and spread over the class (measured on 512 x 1000 samples, seed 99, see
     ``training.train.measure_normalisation``). y shares the scale of P2, which it measures."""
     x_mean, x_std = [27.7, 47.5], [16.4, 15.2]
-    return {"in_mean": list(plant.U_S) + [x_mean[1]], "in_std": [20.0, 20.0, x_std[1]],
+    u_s = registry.builtin("evaporator").u_s
+    return {"in_mean": list(u_s) + [x_mean[1]], "in_std": [20.0, 20.0, x_std[1]],
             "x_mean": x_mean, "x_std": x_std}
 
 
@@ -148,7 +188,8 @@ def training_summary(cfg: dict, model: MetaFilter, iters: int, wall_time_s: floa
         "final_val": history[-1] if history else None, "history": history,
         "train_config": cfg, "torch": torch.__version__,
         "weights": "ema" if cfg.get("ema", 0) > 0 else "last",
-        "input_prior": input_prior_record(ClassPrior(inputs=cfg.get("inputs", "prbs"))),
+        "input_prior": input_prior_record(class_prior(cfg.get("plant", registry.DEFAULT),
+                                                      inputs=cfg.get("inputs", "prbs"))),
     }
 
 

@@ -45,6 +45,10 @@ class ModelConfig:
     n_x: int = 2
     measured_state: int = 1  # index in x of the state that y measures (P2)
     y_skip: bool = True  # estimate the measured state as y + learned correction
+    # The measurement skips as (state i, output j, sign): y_j's normalised value onto state
+    # i's (classes whose outputs measure states directly, ``PlantClass.direct_measurements``).
+    # None: the one skip (measured_state, y0, +1) of the evaporator's models.
+    skip_links: tuple | None = None
     dropout: float = 0.0  # data is endless: no dropout by default
     # Streaming window (see filters.meta): once a stream outgrows n_ctx, its first
     # ``anchor`` samples stay in the window and the latest samples follow them, marked by the
@@ -266,9 +270,11 @@ class MetaFilter(nn.Module):
         self.register_buffer("in_std", torch.ones(n_in))
         self.register_buffer("x_mean", torch.zeros(cfg.n_x))
         self.register_buffer("x_std", torch.ones(cfg.n_x))
-        skip = torch.zeros(cfg.n_x, n_in)  # maps the normalised y onto the measured state
+        skip = torch.zeros(cfg.n_x, n_in)  # maps the normalised y onto the measured states
         if cfg.y_skip:
-            skip[cfg.measured_state, cfg.n_u] = 1.0
+            links = cfg.skip_links if cfg.skip_links is not None else [(cfg.measured_state, 0, 1)]
+            for i, j, sign in links:
+                skip[int(i), cfg.n_u + int(j)] = float(sign)
         self.register_buffer("skip", skip)
         # The links into the physical range (their slopes are set with the normalisation).
         self.physical = cfg.x_bounds is not None

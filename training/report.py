@@ -1,6 +1,7 @@
 """The evaluation report: ``report.md`` (results table) and the PNG figures.
 
-Figures, after the paper's: ``abs_error_x1.png`` / ``abs_error_x2.png`` (Figs. 3 and 5:
+Figures, after the paper's: ``abs_error_x1.png`` / ``abs_error_x2.png`` / ... one per state
+of the set's class (Figs. 3 and 5:
 mean +/- std over instances of ``|x - x_hat|`` at each k, one line and band per
 backend), ``boxplot.png`` (Fig. 6: the absolute error over all instances and samples,
 per backend and state) and ``cpu_time.png`` (Fig. 4: time per step at each k, mean +/- std
@@ -13,15 +14,32 @@ from pathlib import Path
 
 import numpy as np
 
-from plants import evaporator as plant
+from plants import registry
+from plants.declaration import PlantClass
 
 FIGURES = ("abs_error_x1.png", "abs_error_x2.png", "boxplot.png", "cpu_time.png")
 COLORS = {"meta_filter": "tab:blue", "ekf_oracle": "tab:green", "ekf_augmented": "tab:orange",
           "ekf_nominal": "tab:red", "class_pf": "tab:purple",
-          "meta_filter_full_window": "tab:cyan"}
+          "meta_filter_full_window": "tab:cyan", "ekf_augmented_all": "tab:brown"}
 # ekf_augmented sits on top of ekf_oracle (and the full window near meta_filter): keep both visible
 LINESTYLES = {"ekf_augmented": "--", "meta_filter_full_window": ":"}
-STATE_LABELS = (f"x1 = {plant.STATE_NAMES[0]} [%]", f"x2 = {plant.STATE_NAMES[1]} [kPa]")
+
+
+def state_labels(pc: PlantClass) -> tuple[str, ...]:
+    """``x1 = X2 [%]``, ... for the class's states."""
+    return tuple(f"x{i + 1} = {v.name} [{v.unit}]" for i, v in enumerate(pc.states))
+
+
+def _class(data: dict) -> PlantClass:
+    name = str(data.get("plant", registry.DEFAULT))
+    return registry.load(name if name in registry.BUILTIN else registry.DEFAULT)
+
+
+def figure_names(nx: int) -> tuple[str, ...]:
+    return (*(f"abs_error_x{j + 1}.png" for j in range(nx)), "boxplot.png", "cpu_time.png")
+
+
+STATE_LABELS = state_labels(registry.builtin("evaporator"))
 
 
 def _ok(runs: dict, name: str, n: int) -> np.ndarray:
@@ -58,19 +76,22 @@ def figures(out: Path, data: dict, runs: dict) -> None:
 
     n, T = data["u"].shape[:2]
     t = np.arange(T) * float(data["Ts"])
-    for j in range(plant.NX):
+    nx = data["x"].shape[-1]
+    labels = state_labels(_class(data)) if len(state_labels(_class(data))) == nx else tuple(
+        f"x{j + 1} []" for j in range(nx))
+    for j in range(nx):
         fig, ax = plt.subplots(figsize=(8, 4.2))
         _bands(ax, t, {b: np.abs(data["x"][_ok(runs, b, n), :, j]
                                  - r.x_hat[_ok(runs, b, n), :, j]) for b, r in runs.items()})
         ax.set_xlabel("time [s]")
-        ax.set_ylabel(f"|x{j + 1} - x̂{j + 1}|  {STATE_LABELS[j].split(' ')[-1]}")
-        ax.set_title(f"Absolute error on {STATE_LABELS[j]}: mean ± std over {n} instances")
+        ax.set_ylabel(f"|x{j + 1} - x̂{j + 1}|  {labels[j].split(' ')[-1]}")
+        ax.set_title(f"Absolute error on {labels[j]}: mean ± std over {n} instances")
         ax.legend(loc="upper right", fontsize=8)
         fig.tight_layout()
         fig.savefig(out / f"abs_error_x{j + 1}.png", dpi=110)
         plt.close(fig)
 
-    fig, axes = plt.subplots(1, plant.NX, figsize=(4 + 1.3 * len(runs), 4.2))
+    fig, axes = plt.subplots(1, nx, figsize=(4 + 1.3 * len(runs) * max(1, nx // 2), 4.2))
     names = list(runs)
     for j, ax in enumerate(axes):
         errs = [np.abs(data["x"][_ok(runs, b, n), :, j]
@@ -81,7 +102,7 @@ def figures(out: Path, data: dict, runs: dict) -> None:
         for patch, b in zip(box["boxes"], names, strict=True):
             patch.set_facecolor(COLORS.get(b, "lightgray"))
             patch.set_alpha(0.5)
-        ax.set_title(f"|error| on {STATE_LABELS[j]}", fontsize=10)
+        ax.set_title(f"|error| on {labels[j]}", fontsize=10)
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(f"Absolute error over {n} instances x {T} samples "
                  "(box: quartiles, whiskers: 1.5 IQR, outliers not drawn)", fontsize=9)
@@ -111,11 +132,13 @@ def _pair(d: dict | None, key: str = "x") -> str:
 def table(metrics: dict) -> str:
     """The results table (markdown) of ``metrics`` (see :func:`training.evaluate.evaluate`)."""
     after500 = metrics["T"] > 500
-    head = ["backend", "RMSE x1 / x2", "RMSE noiseless x1 / x2", "MAE x1 / x2",
-            "RMSE k<50 x1 / x2", "RMSE k>=50 x1 / x2", "RMSE k<200 x1 / x2",
-            "RMSE k>=200 x1 / x2"]
-    head += ["RMSE 50<=k<500 x1 / x2", "RMSE k>=500 x1 / x2"] if after500 else []
-    head += ["95% coverage x1 / x2", "unphysical", "ms/step mean (p50, p99)", "failed"]
+    nx = len(metrics.get("state_names", ("X2", "P2")))
+    xs = " / ".join(f"x{j + 1}" for j in range(nx))
+    head = ["backend", f"RMSE {xs}", f"RMSE noiseless {xs}", f"MAE {xs}",
+            f"RMSE k<50 {xs}", f"RMSE k>=50 {xs}", f"RMSE k<200 {xs}",
+            f"RMSE k>=200 {xs}"]
+    head += [f"RMSE 50<=k<500 {xs}", f"RMSE k>=500 {xs}"] if after500 else []
+    head += [f"95% coverage {xs}", "unphysical", "ms/step mean (p50, p99)", "failed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, m in metrics["backends"].items():
         t = m["ms_per_step"]
@@ -134,13 +157,16 @@ def write(out: Path, metrics: dict, data: dict, runs: dict, with_figures: bool =
     if with_figures:
         figures(out, data, runs)
     mc = metrics["machine"]
+    labels = ", ".join(state_labels(_class(data))) if data["x"].shape[-1] == len(
+        state_labels(_class(data))) else "x1, x2, ... the states"
     i0, i1 = metrics["instances"]
     text = [
         "# Evaluation report", "",
         f"Test set `{metrics['test_set']}`: instances {i0}..{i1 - 1} ({metrics['n']}), "
         f"T = {metrics['T']} samples, Ts = {metrics['Ts']} s."
         + (f" Model `{metrics['model']}`." if metrics["model"] else ""), "",
-        "RMSE and MAE over all instances and samples; x1 = X2 [%], x2 = P2 [kPa]; against "
+        f"Class `{metrics.get('plant', 'evaporator')}`. RMSE and MAE over all instances and "
+        f"samples; {labels}; against "
         "the true state x unless marked noiseless. Coverage: fraction of true states inside "
         "x_hat +/- 1.96 std. Time: " + metrics["clock"] + " of the `step` call alone.", "",
         table(metrics),
@@ -150,5 +176,6 @@ def write(out: Path, metrics: dict, data: dict, runs: dict, with_figures: bool =
         f"numpy {mc['numpy']}; {metrics['created']}.", "",
     ]
     if with_figures:
-        text += ["## Figures", ""] + [f"![{f[:-4]}]({f})" for f in FIGURES] + [""]
+        text += ["## Figures", ""] + [f"![{f[:-4]}]({f})"
+                                      for f in figure_names(data["x"].shape[-1])] + [""]
     (out / "report.md").write_text("\n".join(text))

@@ -1,7 +1,12 @@
-"""Train the meta-filter on an endless stream of simulated instances of the class.
+"""Train the meta-filter on an endless stream of simulated instances of a plant class.
 
     python -m training.train --preset cpu --iters 12000 --out ~/.cache/evap/cpu \\
         --export models/meta_filter.pt
+    python -m training.train --plant quadruple_tank --preset cpu --out checkpoints/quadruple_tank
+
+``--plant`` names a built-in class or a plant-class file (default the evaporator): the
+model's sizes, its physical range, its measurement skips and its normalisation follow
+from the class, and the exported model names the class and its fingerprint.
 
 A run that outlives one sitting writes its checkpoint into the repository and goes on from it
 (one file per run, replaced by each continuation, with the run's history beside it):
@@ -27,7 +32,8 @@ The decoder is causal, so a window of ``n_ctx`` samples trains every length 1..n
 Loss (normalised units): MSE of the state head on the target state, plus a Gaussian NLL of
 the variance head on the detached error (the variance head reads detached features, so the
 NLL never reaches the mean), plus (``--aux-weight``) the MSE of an auxiliary head that
-predicts the instance's 19 normalised parameters: a direct signal for identifying the plant.
+predicts the instance's normalised parameters (those with a spread; the evaporator's 19): a
+direct signal for identifying the plant.
 AdamW, linear warmup + cosine decay, gradient clipping; validation and export use an
 exponential moving average of the weights (``--ema``).
 """
@@ -47,16 +53,18 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from plants import evaporator as plant
+from plants import registry
+from plants.declaration import PlantClass
 from training.export import export, load_checkpoint, set_normalisation, training_summary
 from training.model import PRESETS, MetaFilter, ModelConfig
-from training.simulate import INPUT_KINDS, ClassPrior, sample_instances
+from training.simulate import INPUT_KINDS, ClassPrior, class_prior, resolved, sample_instances
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 @dataclass
 class TrainConfig:
+    plant: str = registry.DEFAULT  # the class: a built-in name or a plant-class file
     preset: str = "cpu"  # model preset: paper | cpu | tiny
     n_layer: int = 0  # > 0 overrides the preset
     n_head: int = 0
@@ -72,12 +80,14 @@ class TrainConfig:
     grad_clip: float = 1.0
     target: str = "x"  # x (true state, SPEC 1.7) or x_noiseless (the paper's target)
     inputs: str = "mixture"  # input kind of the training prior (training.simulate.INPUT_KINDS)
-    aux_weight: float = 0.0  # > 0: auxiliary head on the 19 normalised parameters, this weight
+    aux_weight: float = 0.0  # > 0: auxiliary head on the normalised parameters, this weight
     ema: float = 0.999  # decay of the weight average used for validation and export (0 = off)
-    # The measured state's error is scored in units of the measurement-noise std (sqrt(R)),
-    # the hidden state's in its class std: in class units the P2 error (~1 kPa against a
-    # 15 kPa spread) is 100x smaller than X2's and the trunk would never learn to denoise.
-    measured_loss_scale: float = 2.0**0.5  # 0 = class std for every state
+    # A measured state's error is scored in units of the measurement-noise std (sqrt(R),
+    # in the state's units), the hidden states' in their class std: in class units the P2
+    # error (~1 kPa against a 15 kPa spread) is 100x smaller than X2's and the trunk would
+    # never learn to denoise. < 0: the class's noise std (the evaporator: sqrt(2)); > 0: this
+    # scale for every measured state; 0 = class std for every state.
+    measured_loss_scale: float = -1.0
     pool_size: int = 256  # trajectories per simulated pool
     pool_reuse: float = 2.0  # windows drawn per trajectory before the pool is renewed
     p_start: float = 0.45  # share of windows that start at sample 0
@@ -108,6 +118,9 @@ class TrainConfig:
     progress: bool = True
     extra: dict = field(default_factory=dict)  # free-form notes saved with the model
 
+    def plant_class(self) -> PlantClass:
+        return registry.load(self.plant)
+
     def model_config(self) -> ModelConfig:
         cfg = dataclasses.replace(PRESETS[self.preset])
         for name in ("n_layer", "n_head", "d_model", "n_ctx"):
@@ -115,19 +128,35 @@ class TrainConfig:
                 setattr(cfg, name, getattr(self, name))
         if self.anchor >= 0:
             cfg.anchor = self.anchor
-        cfg.n_aux = plant.N_PARAMS if self.aux_weight > 0 else 0
+        pc = self.plant_class()
+        cfg.n_aux = len(uncertain(self.prior())) if self.aux_weight > 0 else 0
+        if pc.name != "evaporator":  # the evaporator's models keep the presets' fields
+            links = pc.direct_measurements()
+            cfg.n_u, cfg.n_y, cfg.n_x = pc.nu, pc.ny, pc.nx
+            cfg.x_bounds = tuple((v.low, v.high) for v in pc.states)
+            cfg.skip_links = tuple((i, j, 1.0 if c > 0 else -1.0) for j, i, c, _ in links)
+            cfg.y_skip = bool(links)
+            cfg.measured_state = links[0][1] if links else 0
         return cfg
 
     def prior(self) -> ClassPrior:
         if self.inputs not in INPUT_KINDS:
             raise ValueError(f"unknown input kind {self.inputs!r}: one of {INPUT_KINDS}")
-        return ClassPrior(inputs=self.inputs)
+        return class_prior(self.plant, inputs=self.inputs)
+
+
+def uncertain(prior: ClassPrior) -> torch.Tensor:
+    """Indices of the parameters the prior spreads (spread > 0): the auxiliary head's."""
+    return torch.nonzero(resolved(prior)["spread"] > 0).flatten()
 
 
 def normalised_params(params: torch.Tensor, prior: ClassPrior) -> torch.Tensor:
-    """(..., 19) parameters -> their multipliers' draws rescaled to unit variance."""
-    nominal = torch.tensor(plant.NOMINAL, dtype=params.dtype)
-    return (params / nominal - 1.0) / prior.param_spread * math.sqrt(3.0)
+    """(..., n_params) parameters -> the draws of the spread ones' multipliers, rescaled to
+    unit variance (..., n_uncertain)."""
+    idx = uncertain(prior)
+    nominal = torch.tensor(prior.cls.nominal, dtype=params.dtype)[idx]
+    spread = resolved(prior)["spread"].to(params.dtype)[idx]
+    return (params[..., idx] / nominal - 1.0) / spread * math.sqrt(3.0)
 
 
 # -- data ----------------------------------------------------------------------------------
@@ -149,9 +178,9 @@ class WindowStream:
         self.drawn = 0
 
     def next(self, B: int) -> tuple[torch.Tensor, ...]:
-        """A batch of raw windows (B, n_ctx, 3), their target states (B, n_ctx, 2), the
-        position of each window's gap (B,) (n_ctx: none) and the instances' normalised
-        parameters (B, 19)."""
+        """A batch of raw windows (B, n_ctx, nu + ny), their target states (B, n_ctx, nx),
+        the position of each window's gap (B,) (n_ctx: none) and the instances' normalised
+        parameters (B, n_uncertain)."""
         if self.pool is None or self.drawn >= self.cfg.pool_reuse * self.cfg.pool_size:
             self._renew()
         self.drawn += B
@@ -211,12 +240,17 @@ def validation_set(cfg: TrainConfig, n_ctx: int, anchor: int):
 def measure_normalisation(seed: int = 99, n: int = 512, T: int = 1000,
                           prior: ClassPrior | None = None) -> dict:
     """Normalisation constants of the class, from a fixed pilot set."""
-    d = sample_instances(n, T, torch.Generator().manual_seed(seed), prior or ClassPrior())
+    prior = prior or class_prior()
+    d = sample_instances(n, T, torch.Generator().manual_seed(seed), prior)
     u_mean, u_std = d["u"].mean((0, 1)), d["u"].std((0, 1))
     x_mean, x_std = d["x"].mean((0, 1)), d["x"].std((0, 1))
-    # y measures P2: give it P2's constants, so the skip connection y -> P2 is exact.
-    return {"in_mean": u_mean.tolist() + [x_mean[1].item()],
-            "in_std": u_std.tolist() + [x_std[1].item()],
+    y_mean, y_std = d["y"].mean((0, 1)).tolist(), d["y"].std((0, 1)).tolist()
+    # An output y_j = c x_i + d gets x_i's constants mapped through it, so that the skip
+    # connection y_j -> x_i is exact (the evaporator: y = P2 gets P2's).
+    for j, i, c, off in prior.cls.direct_measurements():
+        y_mean[j] = c * x_mean[i].item() + off
+        y_std[j] = abs(c) * x_std[i].item()
+    return {"in_mean": u_mean.tolist() + y_mean, "in_std": u_std.tolist() + y_std,
             "x_mean": x_mean.tolist(), "x_std": x_std.tolist()}
 
 
@@ -224,9 +258,12 @@ def measure_normalisation(seed: int = 99, n: int = 512, T: int = 1000,
 def state_weights(model: MetaFilter, cfg: TrainConfig) -> torch.Tensor:
     """(n_x,) weights of the normalised squared errors (see ``measured_loss_scale``)."""
     weights = torch.ones_like(model.x_std)
-    measured = int(model.skip.sum(dim=1).argmax()) if model.skip.any() else 1
-    if cfg.measured_loss_scale > 0:
-        weights[measured] = (model.x_std[measured] / cfg.measured_loss_scale) ** 2
+    if cfg.measured_loss_scale == 0:
+        return weights
+    pc = cfg.plant_class()
+    for j, i, c, _ in pc.direct_measurements():
+        scale = cfg.measured_loss_scale if cfg.measured_loss_scale > 0 else pc.R[j] ** 0.5 / abs(c)
+        weights[i] = (model.x_std[i] / scale) ** 2
     return weights
 
 
