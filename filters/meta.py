@@ -77,15 +77,15 @@ class MetaStream:
     """One stream's state: its cache slot, its first and latest raw samples and counters."""
 
     slot: int
-    history: np.ndarray  # (n_ctx, 3) ring buffer of raw (u1, u2, y)
-    prefix: np.ndarray  # (anchor, 3) the stream's first samples, kept in every window
+    history: np.ndarray  # (n_ctx, nu + ny) ring buffer of raw (u, y) (the evaporator: 3)
+    prefix: np.ndarray  # (anchor, nu + ny) the stream's first samples, kept in every window
     n_seen: int = 0  # samples consumed so far (the next one is k = n_seen)
     pos: int = 0  # samples in the current window, i.e. cache positions in use
     gapped: bool = False  # the window has been rebuilt: prefix, gap, latest samples
     open: bool = True
 
     def recent(self, m: int) -> np.ndarray:
-        """The latest m samples (m <= min(n_seen, n_ctx)), oldest first: (m, 3)."""
+        """The latest m samples (m <= min(n_seen, n_ctx)), oldest first: (m, nu + ny)."""
         n_ctx, end = len(self.history), self.n_seen % len(self.history)
         start = (self.n_seen - m) % n_ctx
         if m == 0:
@@ -95,12 +95,14 @@ class MetaStream:
         return np.concatenate((self.history[start:], self.history[:end]))
 
 
-def _check_sample(u, y) -> np.ndarray:
-    """(u (2,), y (1,)) -> raw token (3,) float64, or ValueError saying what is wrong."""
+def _check_sample(u, y, n_u: int = 2, n_y: int = 1) -> np.ndarray:
+    """(u (n_u,), y (n_y,)) -> raw token (n_u + n_y,) float64, or ValueError saying what is
+    wrong."""
     u = np.asarray(u, dtype=np.float64).reshape(-1)
     y = np.asarray(y, dtype=np.float64).reshape(-1)
-    if u.shape != (2,) or y.shape != (1,):
-        raise ValueError(f"expected u of length 2 and y of length 1, got {u.size} and {y.size}")
+    if u.shape != (n_u,) or y.shape != (n_y,):
+        raise ValueError(f"expected u of length {n_u} and y of length {n_y}, got {u.size} "
+                         f"and {y.size}")
     w = np.concatenate([u, y])
     if not np.isfinite(w).all():
         raise ValueError("u and y must be finite numbers")
@@ -130,6 +132,10 @@ class MetaFilterEngine:
         self.digest = file_digest(model_path)
         self.n_ctx: int = int(self.meta["n_ctx"])
         self.n_x: int = int(self.meta["config"]["n_x"])
+        # the sizes of the model's class (the evaporator's files before plant classes: 2, 1)
+        self.n_u: int = int(self.meta["config"].get("n_u", 2))
+        self.n_y: int = int(self.meta["config"].get("n_y", 1))
+        self.n_in = self.n_u + self.n_y
         self.anchor: int = int(self.meta["config"].get("anchor", 0))
         self.keep = (self.n_ctx - self.anchor) // 2  # latest samples kept at a rebuild
         if not 0 <= self.anchor < self.n_ctx - 1:
@@ -152,7 +158,7 @@ class MetaFilterEngine:
         self._grow(min(8, max_streams))
         # A lone stream's inputs, written in place through numpy views: building its four
         # small tensors anew took about 20 us of a ~350 us one-stream step (profiled here).
-        self._lone_w = torch.zeros(1, 3)
+        self._lone_w = torch.zeros(1, self.n_in)
         self._lone_where = torch.zeros(3, dtype=torch.long)  # slot, pos, after_gap
         self._lone_w_np, self._lone_where_np = self._lone_w.numpy(), self._lone_where.numpy()
         self._lone_where_args = [self._lone_where[i:i + 1]
@@ -193,8 +199,8 @@ class MetaFilterEngine:
                 raise CapacityError(f"all {self.max_streams} meta-filter streams are in use")
             self._grow(min(self.max_streams, max(1, 2 * self._capacity)))
         slot = heapq.heappop(self._free)
-        return MetaStream(slot=slot, history=np.zeros((self.n_ctx, 3)),
-                          prefix=np.zeros((self.anchor, 3)))
+        return MetaStream(slot=slot, history=np.zeros((self.n_ctx, self.n_in)),
+                          prefix=np.zeros((self.anchor, self.n_in)))
 
     def close(self, stream: MetaStream) -> None:
         if stream.open:
@@ -216,13 +222,14 @@ class MetaFilterEngine:
 
     def restore(self, streams: list[MetaStream], w: np.ndarray) -> list[Estimate]:
         """Bring fresh streams, in one batched pass, to where streaming the raw samples
-        w (B, n, 3) one by one would have left them: the same window, cache contents and
+        w (B, n, nu + ny) one by one would have left them: the same window, cache contents and
         counters. Returns each stream's estimate at k = n - 1 (a stream restored from its
         record, e.g. after a restart; the benchmarks start long streams this way)."""
         w = np.asarray(w, dtype=np.float64)
         B, n = w.shape[:2]
-        if w.shape != (len(streams), n, 3) or n < 1 or not np.isfinite(w).all():
-            raise ValueError(f"expected finite samples of shape ({len(streams)}, n >= 1, 3), "
+        if w.shape != (len(streams), n, self.n_in) or n < 1 or not np.isfinite(w).all():
+            raise ValueError(f"expected finite samples of shape ({len(streams)}, n >= 1, "
+                             f"{self.n_in}), "
                              f"got {w.shape}")
         if any(not s.open or s.n_seen for s in streams):
             raise ValueError("restore takes fresh, open streams")
@@ -265,8 +272,8 @@ class MetaFilterEngine:
                              f"{self.anchor}")
         n, pos, gapped = int(state["n_seen"]), int(state["pos"]), bool(state["gapped"])
         recent, prefix = np.asarray(state["recent"]), np.asarray(state["prefix"])
-        ok = (n >= 0 and recent.shape == (min(n, self.n_ctx), 3)
-              and prefix.shape == (min(n, self.anchor), 3)
+        ok = (n >= 0 and recent.shape == (min(n, self.n_ctx), self.n_in)
+              and prefix.shape == (min(n, self.anchor), self.n_in)
               and gapped == (n > self.n_ctx and self.anchor > 0)
               and pos == (self.anchor if gapped else 0) + self.latest_in_window(n)
               and np.isfinite(recent).all() and np.isfinite(prefix).all())
@@ -275,7 +282,7 @@ class MetaFilterEngine:
                              f"{gapped}, {len(recent)} recent samples)")
 
     def window_of(self, state: dict) -> np.ndarray:
-        """The raw samples (pos, 3) whose keys and values the cache holds for ``state``."""
+        """The raw samples (pos, nu + ny) whose keys and values the cache holds for ``state``."""
         pos, recent = int(state["pos"]), np.asarray(state["recent"], dtype=np.float64)
         if state["gapped"]:
             return np.concatenate([state["prefix"], recent[len(recent) - (pos - self.anchor):]])
@@ -317,7 +324,7 @@ class MetaFilterEngine:
     def step_many(self, streams: list[MetaStream], u: np.ndarray, y: np.ndarray) -> list:
         """Advance each stream by one sample in one batched call.
 
-        u (B, 2), y (B, 1); streams distinct and open. Result i is the stream's
+        u (B, nu), y (B, ny); streams distinct and open. Result i is the stream's
         :class:`Estimate`, or the exception for that stream (``ValueError`` for a non-finite
         sample or a closed stream, ``FloatingPointError`` for a non-finite estimate); a
         stream with an exception is left exactly as it was. Arrays of the wrong shape raise
@@ -328,11 +335,13 @@ class MetaFilterEngine:
             raise ValueError("step_many takes each stream at most once per call")
         u = np.asarray(u, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
-        if u.shape != (n, 2) or y.shape != (n, 1):
-            raise ValueError(f"expected u of shape ({n}, 2) and y of shape ({n}, 1) "
-                             f"(a sample is u of length 2 and y of length 1), got {u.shape} "
+        if u.shape != (n, self.n_u) or y.shape != (n, self.n_y):
+            raise ValueError(f"expected u of shape ({n}, {self.n_u}) and y of shape "
+                             f"({n}, {self.n_y}) "
+                             f"(a sample is u of length {self.n_u} and y of length "
+                             f"{self.n_y}), got {u.shape} "
                              f"and {y.shape}")
-        tokens = np.concatenate([u, y], axis=1)  # (B, 3) raw
+        tokens = np.concatenate([u, y], axis=1)  # (B, nu + ny) raw
         finite = np.isfinite(tokens).all(axis=1)
         results: list = [None] * n
         extend, refill = [], []
@@ -372,7 +381,7 @@ class MetaFilterEngine:
                 # Rebuild: prefix, gap, the latest samples (previous ones + the new one).
                 slots = torch.from_numpy(np.array([streams[i].slot for i in refill]))
                 latest = np.stack([np.vstack([streams[i].recent(self.keep - 1), tokens[i]])
-                                   for i in refill])  # (R, keep, 3)
+                                   for i in refill])  # (R, keep, nu + ny)
                 if self.rebuild_from_prefix:  # the prefix's keys stay where they are
                     mean, std = self.model.extend(torch.from_numpy(latest).float(), self.cache,
                                                   slots, self.anchor, True)
@@ -414,7 +423,8 @@ class MetaFilterEngine:
 
     def forward(self, w: np.ndarray, gap_at: int | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
-        """The model on whole windows w (B, T, 3) raw, T <= n_ctx -> x_hat, x_std (B, T, 2).
+        """The model on whole windows w (B, T, nu + ny) raw, T <= n_ctx -> x_hat, x_std
+        (B, T, nx).
 
         gap_at: the windows have a gap before this position (see the window scheme)."""
         w = torch.from_numpy(np.asarray(w, dtype=np.float64)).float()
@@ -468,12 +478,12 @@ class FullWindowMetaFilter:
         self.reset()
 
     def reset(self) -> None:
-        self.buf = np.zeros((2 * self.engine.n_ctx, 3))  # amortised sliding buffer
+        self.buf = np.zeros((2 * self.engine.n_ctx, self.engine.n_in))  # amortised sliding
         self.n = 0  # samples in buf
         self.k = 0
 
     def step(self, u, y) -> Estimate:
-        w = _check_sample(u, y)
+        w = _check_sample(u, y, self.engine.n_u, self.engine.n_y)
         if self.n == len(self.buf):
             keep = self.engine.n_ctx - 1
             self.buf[:keep] = self.buf[self.n - keep:self.n]

@@ -1,8 +1,9 @@
 """The meta-filter's input support: the range of inputs ``u`` its model was trained on.
 
-A model file's ``meta.json`` may carry ``"input_support": {"u_low": [l1, l2], "u_high": [h1,
-h2]}``. Models without it (trained before the key existed) were trained on the band of SPEC
-1.4, ``u_s +/- 20`` per channel, which is the fallback. An estimate for an input outside the
+A model file's ``meta.json`` may carry ``"input_support": {"u_low": [l1, l2, ...], "u_high":
+[h1, h2, ...]}`` (one bound per input of its class). Models without it (the evaporator's,
+trained before the key existed) were trained on the band of SPEC 1.4, ``u_s +/- 20`` per
+channel, which is the fallback. An estimate for an input outside the
 range (bounds inclusive) is flagged ``in_support: false``: the service still answers, but the
 network is extrapolating.
 """
@@ -21,12 +22,12 @@ BAND = 20.0  # SPEC 1.4: the training inputs' levels lie in u_s +/- 20 per chann
 
 @dataclass(frozen=True)
 class InputSupport:
-    u_low: np.ndarray  # (2,)
-    u_high: np.ndarray  # (2,)
+    u_low: np.ndarray  # (nu,)
+    u_high: np.ndarray  # (nu,)
     source: str  # "model" (read from meta.json) or "default" (the SPEC 1.4 band)
 
     def contains(self, U: np.ndarray) -> np.ndarray:
-        """``U`` (B, 2) -> (B,) bool: each row within the bounds, inclusive."""
+        """``U`` (B, nu) -> (B,) bool: each row within the bounds, inclusive."""
         return ((self.u_low <= U) & (self.u_high >= U)).all(axis=1)
 
     def as_dict(self) -> dict:
@@ -50,13 +51,14 @@ def read_input_support(meta: dict) -> InputSupport:
         return default_support()
     if not isinstance(entry, dict):
         raise ValueError("meta.json input_support must be an object {u_low, u_high}")
+    n_u = int((meta.get("config") or {}).get("n_u", 2))  # the model's class's inputs
     bounds = []
     for name in ("u_low", "u_high"):
         v = entry.get(name)
-        if not (isinstance(v, list) and len(v) == 2
+        if not (isinstance(v, list) and len(v) == n_u
                 and all(isinstance(x, int | float) and not isinstance(x, bool)
                         and math.isfinite(x) for x in v)):
-            raise ValueError(f"meta.json input_support.{name} must be 2 finite numbers")
+            raise ValueError(f"meta.json input_support.{name} must be {n_u} finite numbers")
         bounds.append(np.array(v, dtype=np.float64))
     low, high = bounds
     if (low > high).any():

@@ -62,7 +62,22 @@ def _load_file(resolved: str, mtime_ns: int, size: int) -> PlantClass:
     except Exception as e:
         raise PlantClassError(f"plant-class file {str(path)!r} fails to load: "
                               f"{type(e).__name__}: {e}") from e
-    return _the_class(module, str(path))
+    pc = _the_class(module, str(path))
+    _SOURCES[pc.fingerprint] = resolved
+    return pc
+
+
+_SOURCES: dict[str, str] = {}  # fingerprint -> the file a class was loaded from
+
+
+def spec_of(pc: PlantClass) -> str:
+    """What :func:`load` takes to give ``pc`` again: its name if built in, else its file."""
+    if pc.name in BUILTIN and builtin(pc.name) is pc:
+        return pc.name
+    if pc.fingerprint in _SOURCES:
+        return _SOURCES[pc.fingerprint]
+    raise PlantClassError(f"plant class {pc.name!r} was not loaded from a file; write it in "
+                          "a plant-class file to use it by name")
 
 
 def load(spec: str | os.PathLike | PlantClass | None = None) -> PlantClass:

@@ -203,3 +203,57 @@ def test_a_run_grown_from_a_shallower_checkpoint_starts_as_its_function(tmp_path
                          out=str(tmp_path / "grown"), export=str(tmp_path / "g.pt")))
     assert read_meta(tmp_path / "g.pt")["config"]["n_layer"] == 3
     assert summary["history"][-1]["iter"] == 20
+
+
+def test_a_quadruple_tank_model_follows_its_class(tmp_path):
+    """--plant quadruple_tank: four states, two outputs each skipped onto its level (y/kc at
+    the start), the range 0 < h <= 40, meta.json naming the class and its fingerprint, and
+    the streaming engine equal to forward on the class's samples."""
+    from plants import registry
+
+    qt = registry.builtin("quadruple_tank")
+    summary = train(tiny(tmp_path, plant="quadruple_tank", iters=6, val_every=6,
+                         aux_weight=0.2))
+    assert summary["train_config"]["plant"] == "quadruple_tank"
+    meta = read_meta(tmp_path / "m.pt")
+    assert meta["plant"]["name"] == "quadruple_tank"
+    assert meta["plant"]["fingerprint"] == qt.fingerprint
+    assert meta["state_names"] == ["h1", "h2", "h3", "h4"]
+    assert meta["input_names"] == ["v1", "v2", "y_y1", "y_y2"]
+    cfg = meta["config"]
+    assert (cfg["n_u"], cfg["n_y"], cfg["n_x"], cfg["n_aux"]) == (2, 2, 4, 12)
+    assert cfg["skip_links"] == [[0, 0, 1.0], [1, 1, 1.0]]
+    assert cfg["x_bounds"] == [[0.0, 40.0]] * 4
+    assert meta["input_support"] == {"u_low": [2.0, 2.0], "u_high": [4.0, 4.0]}
+    norm = meta["normalisation"]  # y_j = 0.5 h_j gets h_j's constants through kc
+    np.testing.assert_allclose(norm["in_mean"][2:], 0.5 * np.array(norm["x_mean"][:2]),
+                               rtol=1e-6)
+    np.testing.assert_allclose(norm["in_std"][2:], 0.5 * np.array(norm["x_std"][:2]), rtol=1e-6)
+
+    # An untrained head: the lower levels start at y / kc (through the link into 0..40).
+    torch.manual_seed(0)
+    mcfg = ModelConfig(**{k: tuple(map(tuple, v)) if k in ("x_bounds", "skip_links") else v
+                          for k, v in cfg.items()})
+    m = MetaFilter(mcfg).eval()
+    with torch.no_grad():
+        for key in ("in_mean", "in_std", "x_mean", "x_std"):
+            getattr(m, key).copy_(torch.tensor(norm[key]))
+        m.set_links()
+        w = torch.tensor([[[3.0, 3.0, 6.0, 6.5], [3.5, 2.5, 6.2, 6.1]]])
+        x_hat, _ = m(w)
+        t = torch.cat([w[0, :, 2:] / 0.5, m.x_mean[2:].expand(2, 2)], dim=1)
+        expected = m._physical(t)
+    np.testing.assert_allclose(x_hat[0].numpy(), expected.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(x_hat[0, :, :2].numpy(), [[12, 13], [12.4, 12.2]], atol=0.02)
+
+    engine = MetaFilterEngine(tmp_path / "m.pt")
+    rng = np.random.default_rng(1)
+    w = np.concatenate([rng.uniform(2, 4, (1, 40, 2)), rng.uniform(5, 7, (1, 40, 2))], -1)
+    mean, _ = engine.forward(w)
+    assert mean.shape == (1, 40, 4) and ((mean > 0) & (mean <= 40)).all()
+    stream = engine.open()
+    for k in range(40):
+        est = engine.step_many([stream], w[:, k, :2], w[:, k, 2:])[0]
+        np.testing.assert_allclose(est.x_hat, mean[0, k], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="u of length 2 and y of length 2"):
+        engine.step_many([stream], np.ones((1, 2)), np.ones((1, 1)))

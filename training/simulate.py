@@ -78,7 +78,7 @@ def class_prior(plant: str | PlantClass = registry.DEFAULT, **changes) -> ClassP
     class has one value for every component, as the evaporator does), and ``changes``."""
     pc = registry.load(plant)
     one = lambda v: v[0] if len(set(v)) == 1 else tuple(v)  # noqa: E731
-    spec = plant if isinstance(plant, str) else pc.name
+    spec = plant if isinstance(plant, str) else registry.spec_of(pc)
     return ClassPrior(param_spread=one(pc.spread), x0_spread=one(pc.x0_spread),
                       q_diag=tuple(pc.Q), r_var=pc.R[0] if pc.ny == 1 else tuple(pc.R),
                       Ts=pc.Ts, plant=spec, **changes)
