@@ -310,3 +310,41 @@ def test_reference_parts_merge_into_the_run_over_all_their_instances(tmp_path):
     est = np.load(runs / "eval_k" / "estimates.npz")["ekf_nominal"][:1]
     want = np.sqrt(np.mean((data["x"][:1] - est) ** 2, axis=(0, 1)))
     assert rows[1].split("|")[2].strip() == f"{want[0]:.3g} / {want[1]:.3g}"
+
+
+def test_a_quadruple_tank_set_runs_its_class_filters(tmp_path):
+    """A set of another class: every backend follows it (four states), the every-parameter
+    augmented EKF is scored beside the others, the EKFs are the class's own, and a model of
+    the evaporator is refused for it."""
+    from plants import registry
+    from training.export import export_untrained
+    from training.simulate import class_prior
+
+    qt = registry.builtin("quadruple_tank")
+    sets = sample_instances(3, 60, torch.Generator().manual_seed(41),
+                            class_prior("quadruple_tank", inputs="steps"))
+    sets.pop("n_rejected")
+    path = tmp_path / "qt.npz"
+    save_experiments(path, sets, "quadruple_tank")
+    backends = ["ekf_oracle", "ekf_augmented", "ekf_augmented_all", "ekf_nominal"]
+    m = ev.evaluate(path, tmp_path / "out", backends, progress=False)
+    assert m["plant"] == "quadruple_tank" and m["plant_fingerprint"] == qt.fingerprint
+    assert m["state_names"] == ["h1", "h2", "h3", "h4"]
+    est = np.load(tmp_path / "out" / "estimates.npz")
+    for b in backends:
+        assert len(m["backends"][b]["rmse"]["x"]) == 4 and m["backends"][b]["n_unphysical"] == 0
+        assert est[b].shape == (3, 60, 4)
+    # ekf_oracle is the class's EKF with each instance's parameters, step by step.
+    f = EKF(sets["params"][1].numpy(), plant=qt)
+    ref = np.stack([f.step(sets["u"][1, k].numpy(), sets["y"][1, k].numpy()).x_hat
+                    for k in range(60)])
+    np.testing.assert_array_equal(est["ekf_oracle"][1], ref)
+    for j in range(1, 5):
+        assert (tmp_path / "out" / f"abs_error_x{j}.png").is_file()
+    evap_model = export_untrained(tmp_path / "evap.pt")
+    with pytest.raises(ValueError, match="a model of the class 'evaporator', not "
+                                         "'quadruple_tank'"):
+        ev.evaluate(path, tmp_path / "out2", ["meta_filter"], model_path=evap_model,
+                    progress=False)
+    with pytest.raises(ValueError, match="written for the evaporator only"):
+        ev.evaluate(path, tmp_path / "out3", ["class_pf"], progress=False)
