@@ -68,6 +68,20 @@ def file_digest(path: str | os.PathLike) -> str:
     return "sha256:" + h.hexdigest()
 
 
+def check_model_class(meta: dict, plant) -> None:
+    """``ValueError`` unless the model whose ``meta.json`` is ``meta`` serves the plant class
+    ``plant`` (a :class:`plants.declaration.PlantClass`) as it is declared today: the same
+    name and fingerprint (SPEC 11.2). A model from before plant classes (no ``plant`` in its
+    metadata) is the evaporator's."""
+    rec = meta.get("plant") or {"name": "evaporator"}
+    if rec.get("name") != plant.name:
+        raise ValueError(f"a model of the class {rec.get('name')!r}, not {plant.name!r}")
+    if rec.get("fingerprint", plant.fingerprint) != plant.fingerprint:
+        raise ValueError(f"a model trained on the class {plant.name!r} with fingerprint "
+                         f"{rec['fingerprint']}; its declaration has changed since "
+                         f"(fingerprint {plant.fingerprint})")
+
+
 class CapacityError(RuntimeError):
     """Every cache slot is taken: close a stream first or raise ``max_streams``."""
 

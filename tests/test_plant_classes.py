@@ -319,3 +319,15 @@ def test_declaration_errors_are_plant_class_errors():
         PlantClass(**{**kw, "P0": (1.0, 1.0, 1.0)})
     with pytest.raises(PlantClassError, match="R must be > 0"):
         PlantClass(**{**kw, "R": (0.0, 0.1)})
+
+
+def test_a_model_names_its_class_and_a_changed_declaration_is_refused():
+    from filters.meta import check_model_class
+
+    check_model_class({"plant": {"name": "quadruple_tank", "fingerprint": QT.fingerprint}}, QT)
+    check_model_class({}, EVAP)  # a model from before plant classes: the evaporator's
+    with pytest.raises(ValueError, match="a model of the class 'evaporator', not "
+                                         "'quadruple_tank'"):
+        check_model_class({}, QT)
+    with pytest.raises(ValueError, match="its declaration has changed since"):
+        check_model_class({"plant": {"name": "quadruple_tank", "fingerprint": "0" * 16}}, QT)

@@ -387,19 +387,15 @@ def evaluate(test_set_path: str | os.PathLike, out_dir: str | os.PathLike,
 
 
 def check_model_class(model_path: Path, pc: PlantClass) -> None:
-    """``ValueError`` unless the model at ``model_path`` serves ``pc`` as declared today (a
-    model from before plant classes, without ``plant`` in its meta.json, is the
-    evaporator's)."""
+    """``ValueError`` unless the model at ``model_path`` serves ``pc`` as declared today
+    (:func:`filters.meta.check_model_class`)."""
+    from filters.meta import check_model_class as check
     from training.export import read_meta
 
-    rec = read_meta(model_path).get("plant") or {"name": "evaporator"}
-    if rec["name"] != pc.name:
-        raise ValueError(f"{model_path} is a model of the class {rec['name']!r}, not "
-                         f"{pc.name!r}")
-    if rec.get("fingerprint", pc.fingerprint) != pc.fingerprint:
-        raise ValueError(f"{model_path} was trained on the class {pc.name!r} with fingerprint "
-                         f"{rec['fingerprint']}; its declaration has changed since "
-                         f"(fingerprint {pc.fingerprint})")
+    try:
+        check(read_meta(model_path), pc)
+    except ValueError as e:
+        raise ValueError(f"{model_path} is {e}") from None
 
 
 def main(argv: list[str] | None = None) -> dict:
