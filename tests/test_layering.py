@@ -19,6 +19,8 @@ PROJECT = ("plants", "filters", "training", "service", "clients", "benchmarks")
 # itself and the parts named here; nothing else of the project.
 MAY_IMPORT: dict[str, set[str]] = {
     "plants": set(),
+    # ``python -m plants check``: a class is usable if it simulates and its EKF runs
+    "plants.__main__": {"plants", "filters", "training"},
     "filters": {"plants"},
     "training": {"plants", "filters"},
     "service": set(),  # the package itself, empty
@@ -50,6 +52,8 @@ def _module(path: Path) -> str:
 
 
 def _part(module: str) -> str:
+    if module.endswith(".__main__"):  # a package's command is an entry point of its own
+        return module
     parts = module.split(".")
     return ".".join(parts[:2]) if parts[0] == "service" and len(parts) > 1 else parts[0]
 
