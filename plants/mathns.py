@@ -21,24 +21,24 @@ import torch
 FUNCTIONS = ("sqrt", "exp", "log", "tanh", "sin", "cos", "fmax", "fmin", "abs")
 
 
-def _torch_fmax(a, b):
+def _torch_extreme(a, b, both, bound: str, scalar):
+    """fmax or fmin of tensors and numbers: ``both`` for two tensors, a clamp of the tensor
+    at the number (``bound`` is the clamp's side), ``scalar`` for two numbers."""
     if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
-        return torch.maximum(a, b)
+        return both(a, b)
     if isinstance(a, torch.Tensor):
-        return torch.clamp(a, min=b)
+        return torch.clamp(a, **{bound: b})
     if isinstance(b, torch.Tensor):
-        return torch.clamp(b, min=a)
-    return max(a, b)
+        return torch.clamp(b, **{bound: a})
+    return scalar(a, b)
+
+
+def _torch_fmax(a, b):
+    return _torch_extreme(a, b, torch.maximum, "min", max)
 
 
 def _torch_fmin(a, b):
-    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
-        return torch.minimum(a, b)
-    if isinstance(a, torch.Tensor):
-        return torch.clamp(a, max=b)
-    if isinstance(b, torch.Tensor):
-        return torch.clamp(b, max=a)
-    return min(a, b)
+    return _torch_extreme(a, b, torch.minimum, "max", min)
 
 
 def _as_tensor(fn):
