@@ -142,7 +142,9 @@ def reference_estimates(backend: str, params: np.ndarray | None, u: np.ndarray,
     from training.evaluate import run_backend
 
     cls = {"ekf": EKF, "ekf_augmented": AugmentedEKF}[backend]
-    data = {"u": u[None], "y": y[None], "params": np.zeros((1, 19))}  # params: see make
+    # params: see make; x: only its shape is read (the state's length)
+    data = {"u": u[None], "y": y[None], "params": np.zeros((1, 19)),
+            "x": np.zeros((1, len(u), 2))}
     run = run_backend(backend, lambda _: cls(params), data, progress=False)
     return run.x_hat[0], run.x_std[0]
 
