@@ -1,4 +1,4 @@
-"""Plain ASGI helpers for the answers given below FastAPI (the sample fast path, a replica's
+"""Plain ASGI functions for the answers given below FastAPI (the sample fast path, a replica's
 forwarding): read a request body, send a JSON answer."""
 
 from __future__ import annotations
