@@ -17,11 +17,13 @@ session state).
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
 import warnings
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -131,9 +133,11 @@ def jit(fun: ca.Function) -> ca.Function:
     else ``cc``), loaded as an external Function; ``fun`` itself, with a warning, if
     compilation fails (same results, about ten times slower).
 
-    The C file and the shared library live in a private temporary directory that is
-    removed once the library is loaded (Linux keeps a loaded library mapped), so nothing
-    is left in the working directory.
+    The library is kept in a cache directory of the user's (:func:`jit_cache_dir`) under
+    the sha256 of its C source and compiler command, so that each process after the first
+    loads it instead of compiling again (a compile takes 0.2-0.7 s of a core per filter
+    kind). Without a writable cache, the C file and the library live in a private temporary
+    directory that is removed once the library is loaded (Linux keeps it mapped).
     """
     name = fun.name()
     try:
@@ -144,16 +148,65 @@ def jit(fun: ca.Function) -> ca.Function:
             gen = ca.CodeGenerator(name + ".c")
             gen.add(fun)
             c_file = gen.generate(tmp + os.sep)
+            command = [compiler, "-O2", "-fPIC", "-shared"]
+            with open(c_file, "rb") as fh:
+                digest = hashlib.sha256(fh.read() + "\0".join(command).encode()).hexdigest()
+            cached = _cached_library(digest)
+            if cached is not None:
+                return ca.external(name, cached)
             so_file = os.path.join(tmp, name + ".so")
-            subprocess.run([compiler, "-O2", "-fPIC", "-shared", c_file, "-o", so_file],
+            subprocess.run([*command, c_file, "-o", so_file],
                            check=True, capture_output=True, timeout=120)
-            return ca.external(name, so_file)
+            kept = _keep_library(so_file, digest)
+            return ca.external(name, kept or so_file)
     except Exception as exc:  # any compiler failure falls back to the interpreted Function
         detail = getattr(exc, "stderr", b"") or b""
         warnings.warn(f"CasADi jit compilation of {name!r} failed ({exc} "
                       f"{detail.decode(errors='replace')[:500]}); using the interpreted Function",
                       RuntimeWarning, stacklevel=2)
         return fun
+
+
+def jit_cache_dir() -> Path | None:
+    """Where compiled EKF steps are kept: ``$EVAP_JIT_CACHE`` (``off``: nowhere), else
+    ``$XDG_CACHE_HOME/evap/casadi`` (``~/.cache/evap/casadi``)."""
+    raw = os.environ.get("EVAP_JIT_CACHE")
+    if raw is not None:
+        return None if raw.strip().lower() in ("", "off", "0", "false") else Path(raw)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "evap" / "casadi"
+
+
+def _cached_library(digest: str) -> str | None:
+    d = jit_cache_dir()
+    path = None if d is None else d / f"{digest}.so"
+    # only a file of this user's, in a directory of this user's: another user's library is
+    # never loaded
+    if path is None or not path.is_file():
+        return None
+    uid = os.getuid()
+    if path.stat().st_uid != uid or d.stat().st_uid != uid or d.stat().st_mode & 0o022:
+        return None
+    return str(path)
+
+
+def _keep_library(so_file: str, digest: str) -> str | None:
+    """Move the library into the cache (atomically: a concurrent process sees the whole file
+    or none); its new path, or None where there is no writable cache."""
+    d = jit_cache_dir()
+    if d is None:
+        return None
+    try:
+        d.mkdir(parents=True, exist_ok=True, mode=0o700)
+        if d.stat().st_uid != os.getuid() or d.stat().st_mode & 0o022:
+            return None
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".so.part")
+        os.close(fd)
+        shutil.copyfile(so_file, tmp)
+        os.replace(tmp, d / f"{digest}.so")
+        return str(d / f"{digest}.so")
+    except OSError:
+        return None
 
 
 @functools.cache
