@@ -49,6 +49,10 @@ class UnknownBackendError(InvalidInputError):
     pass
 
 
+class UnknownPlantError(InvalidInputError):
+    """A plant class the service does not serve (``plants()`` lists those it does)."""
+
+
 class NonFiniteEstimateError(EvapClientError):
     """The sample would make the estimate non-finite; it was not applied."""
 
@@ -105,6 +109,7 @@ class PermissionDeniedError(EvapClientError):
 _BY_KIND: dict[str, type[EvapClientError]] = {
     "invalid_input": InvalidInputError, "malformed_json": InvalidInputError,
     "invalid_params": InvalidParamsError, "unknown_backend": UnknownBackendError,
+    "unknown_plant": UnknownPlantError,
     "non_finite_estimate": NonFiniteEstimateError, "batch_too_large": BatchTooLargeError,
     "unknown_session": UnknownSessionError, "session_exists": SessionExistsError,
     "model_not_loaded": ModelNotLoadedError, "too_many_sessions": TooManySessionsError,
@@ -132,11 +137,12 @@ def error_from_response(r: httpx.Response) -> EvapClientError:
     return cls(detail, status=r.status_code, kind=kind)
 
 
-def _finite_list(v: Sequence[float] | Any, n: int, what: str) -> list[float]:
-    """``v`` as n finite floats: NaN/inf cannot be sent as JSON, so refuse them here."""
+def _finite_list(v: Sequence[float] | Any, what: str) -> list[float]:
+    """``v`` as finite floats: NaN/inf cannot be sent as JSON, so refuse them here (the
+    service checks the lengths against the session's class)."""
     out = [float(x) for x in (v.tolist() if hasattr(v, "tolist") else v)]
-    if len(out) != n or not all(math.isfinite(x) for x in out):
-        raise InvalidInputError(f"{what} must be {n} finite numbers, got {out}")
+    if not out or not all(math.isfinite(x) for x in out):
+        raise InvalidInputError(f"{what} must be finite numbers, got {out}")
     return out
 
 
@@ -170,20 +176,22 @@ class EvapClient:
         return None if r.status_code == 204 else r.json()
 
     def create(self, backend: str | None = None, params: dict[str, float] | None = None,
-               session_id: str | None = None) -> dict:
-        """Open a session; returns ``{"session_id", "backend", "params", "k", ...}``."""
-        body = {k: v for k, v in (("backend", backend), ("params", params),
+               session_id: str | None = None, plant: str | None = None) -> dict:
+        """Open a session of class ``plant`` (default: the service's default class); returns
+        ``{"session_id", "plant", "backend", "params", "k", ...}``."""
+        body = {k: v for k, v in (("plant", plant), ("backend", backend), ("params", params),
                                   ("session_id", session_id)) if v is not None}
         return self._call("POST", "/sessions", body)
 
     def post(self, session_id: str, u: Sequence[float], y: Sequence[float]) -> dict:
-        """One sample ``u`` (2,), ``y`` (1,) -> ``{"k", "x_hat", "x_std"}``."""
+        """One sample ``u`` (nu,), ``y`` (ny,) of the session's class -> ``{"k", "x_hat",
+        "x_std"}`` (``x_std``: one standard deviation)."""
         return self._call("POST", f"/sessions/{session_id}/samples",
-                          {"u": _finite_list(u, 2, "u"), "y": _finite_list(y, 1, "y")})
+                          {"u": _finite_list(u, "u"), "y": _finite_list(y, "y")})
 
     def post_many(self, session_id: str, U: Iterable, Y: Iterable) -> list[dict]:
-        """Samples ``U`` (n, 2), ``Y`` (n, 1) in one request -> n estimates, in order."""
-        samples = [{"u": _finite_list(u, 2, "u"), "y": _finite_list(y, 1, "y")}
+        """Samples ``U`` (n, nu), ``Y`` (n, ny) in one request -> n estimates, in order."""
+        samples = [{"u": _finite_list(u, "u"), "y": _finite_list(y, "y")}
                    for u, y in zip(U, Y, strict=True)]
         return self._call("POST", f"/sessions/{session_id}/samples",
                           {"samples": samples})["estimates"]
@@ -197,6 +205,10 @@ class EvapClient:
 
     def sessions(self) -> list[str]:
         return self._call("GET", "/sessions")["sessions"]
+
+    def plants(self) -> list[dict]:
+        """The plant classes the service serves: names, units, ranges, band, backends."""
+        return self._call("GET", "/plants")["plants"]
 
     def ready(self) -> dict:
         """``/readyz`` whatever its status (it says what is not ready)."""

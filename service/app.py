@@ -35,12 +35,13 @@ from service.cluster.start import start_replica
 from service.core import restore
 from service.core.backends import Backends
 from service.core.metrics import Metrics
+from service.core.plants import served_plants
 from service.core.sessions import SessionStore
 from service.core.swap import ModelRejectedError
 from service.http.errors import install_handlers
 from service.http.fastpath import SamplesFastPath
 from service.http.limits import BodyLimit
-from service.http.routes import admin, dashboard, events, health, sessions
+from service.http.routes import admin, dashboard, events, health, plants, sessions
 from service.http.routes.deps import ReaderDep
 from service.http.sse import EventHub
 from service.lifecycle import Lifecycle
@@ -95,9 +96,10 @@ async def _restore(store: SessionStore, snapshotter: Snapshotter, opened, metric
 
 
 async def _swap_on_hup(backends: Backends, settings: Settings, metrics: Metrics) -> None:
-    """SIGHUP: re-read EVAP_MODEL's file; swap to it if it changed and passes the checks."""
+    """SIGHUP: re-read the default class's model file (EVAP_MODEL for the evaporator); swap to
+    it if it changed and passes the checks."""
     try:
-        model = await backends.swap_model(settings.model)
+        model = await backends.swap_model(backends.plants.models[backends.plants.default])
     except ModelRejectedError as exc:
         metrics.model_swaps.labels(outcome="refused").inc()
         log.error("SIGHUP: model not swapped: %s", exc.detail)
@@ -119,12 +121,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             access = Access.from_settings(s)
             if s.zenoh and s.zenoh_users is not None:
                 read_users(s.zenoh_users)
-        except (KeysFileError, UsersFileError) as exc:
+            plants = served_plants(s)
+        except (KeysFileError, UsersFileError, ValueError) as exc:
             log.error("cannot start: %s", exc)
             raise SystemExit(f"cannot start: {exc}") from None
         app.state.access = access
         metrics = Metrics()
-        backends = Backends(s, metrics)
+        backends = Backends(s, metrics, plants)
+        log.info("plant classes served: %s (default %s)", ", ".join(plants.names()),
+                 plants.default)
         await backends.start(loop)
         bridge = ZenohBridge(s, metrics) if s.zenoh else None
         hub = EventHub(s, metrics)
@@ -191,7 +196,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The documentation routes are the app's own (below), so that they need a key too.
     app = FastAPI(title="evap-metafilter", lifespan=lifespan, telemetry=telemetry,
                   docs_url=None, redoc_url=None, openapi_url=None,
-                  description="In-context state estimation for the evaporation-process class: "
+                  description="In-context state estimation for classes of plants (GET /plants): "
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
     install_handlers(app)
     app.add_middleware(SamplesFastPath)  # POST /sessions/{id}/samples, the hot path
@@ -201,6 +206,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Outermost of all: no body is read past its route's limit (service.http.limits).
     app.add_middleware(BodyLimit)
     app.include_router(sessions.router)
+    app.include_router(plants.router)
     app.include_router(health.router)
     app.include_router(events.router)
     app.include_router(admin.router)
@@ -231,7 +237,8 @@ def _install_docs(app: FastAPI) -> None:
         if app.openapi_schema is None:
             doc = made()
             doc.setdefault("components", {}).setdefault("schemas", {}).update(
-                sessions.body_schemas())
+                sessions.body_schemas(getattr(app.state, "backends", None) and
+                                      app.state.backends.plants))
         return app.openapi_schema
 
     app.openapi = document

@@ -41,7 +41,20 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="EVAP_", extra="ignore")
 
-    model: Path = Field(DEFAULT_MODEL, description="TorchScript meta-filter model file")
+    model: Path = Field(DEFAULT_MODEL, description="the evaporator's TorchScript meta-filter "
+                        "model file")
+    plants: str = Field(
+        "", description="the plant classes served, comma-separated: built-in names "
+        "(evaporator, quadruple_tank) or plant-class files (docs/plants.md); default: every "
+        "built-in class")
+    models: str = Field(
+        "", description="meta-filter models of the other classes: a directory holding "
+        "<class>.pt, or comma-separated <class>=<path> pairs (which win over EVAP_MODEL for "
+        "the evaporator); default: the shipped models directory. A class without a model "
+        "serves the EKF backends only")
+    default_plant: str = Field(
+        "evaporator", description="plant class of sessions created without one (a name "
+        "among EVAP_PLANTS; Zenoh auto-create)")
     default_backend: BackendName = Field(
         "meta_filter", description="backend of sessions created without one (Zenoh auto-create)"
     )

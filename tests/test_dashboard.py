@@ -177,8 +177,8 @@ def points(page, plot: str) -> int:
 def wait_points(page, n: int, last_k: int) -> None:
     page.wait_for_function(
         """([n, k]) => ['x2', 'p2', 'p100', 'f200'].every(id => {
-               const c = document.getElementById('plot-' + id);
-               return c.dataset.points === String(n) && c.dataset.lastK === String(k); })""",
+               const c = document.getElementById('plot-' + id);  // drawn once the class is known
+               return c && c.dataset.points === String(n) && c.dataset.lastK === String(k); })""",
         arg=[n, last_k])
 
 
@@ -192,13 +192,14 @@ def test_list_shows_the_sessions_live(page, server, http):
     row = page.locator('tr[data-session="web-list"]')
     row.wait_for()
     cells = row.locator("td").all_inner_texts()
-    assert cells[:3] == ["web-list", "meta_filter", "3"]
+    assert cells[:4] == ["web-list", "evaporator", "meta_filter", "3"]
     assert cells[6] == "25.0 %"  # 1 of 4 samples outside the model's support
-    assert re.fullmatch(r"-?\d+\.\d\d ± \d+\.\d\d", cells[4])  # X2 with its 95 % half-width
+    # each state with its 95 % band's half-width
+    assert re.fullmatch(r"X2 -?\d+\.\d\d ± \d+\.\d\d\nP2 -?\d+\.\d\d ± \d+\.\d\d", cells[5])
     assert page.locator('tr[data-session="web-list-ekf"] td').nth(6).inner_text() == "–"
     http.post("/sessions/web-list/samples", json={"samples": [inside] * 4})  # live: k moves
     page.wait_for_function("""() => document.querySelector('tr[data-session="web-list"]')
-                                     .children[2].textContent === '7'""")
+                                     .children[3].textContent === '7'""")
     assert row.locator("td").nth(6).inner_text() == "12.5 %"
     page.fill("#filter", "web-list-e")  # the filter narrows the list
     page.wait_for_function("document.querySelectorAll('#sessions tbody tr').length === 1")
@@ -217,7 +218,7 @@ def test_session_plots_gain_samples_over_http_and_zenoh(page, server, http):
         wait_for(lambda: pub.matching_status.matching, what="the service's subscriber")
         page.goto(f"{server.url}/dashboard/sessions/{sid}")
         wait_points(page, 30, 29)  # the ring buffer
-        assert page.inner_text("#backend") == "meta_filter"
+        assert page.inner_text("#backend") == "evaporator · meta_filter"
         before = page.evaluate("document.getElementById('plot-x2').toDataURL()")
         http.post(f"/sessions/{sid}/samples", json=samples(data, range(30, 60)))
         wait_points(page, 60, 59)  # over HTTP, through the event stream
@@ -232,6 +233,31 @@ def test_session_plots_gain_samples_over_http_and_zenoh(page, server, http):
     http.delete(f"/sessions/{sid}")
     page.wait_for_selector("#message:visible")  # the stream ended: the page says why
     assert page.inner_text("#message") == f'Session "{sid}" ended (deleted).'
+
+
+def test_a_session_of_another_class_is_drawn_with_its_names_and_units(page, server, http):
+    """A quadruple-tank session: a plot per level (h1..h4 [cm]), per measured output (y1, y2
+    [V]) and per pump voltage (v1, v2 [V]), every one with the ring buffer's samples."""
+    sid = "web-tanks"
+    http.post("/sessions", json={"plant": "quadruple_tank", "backend": "ekf", "session_id": sid})
+    rng = np.random.default_rng(5)
+    rows = [{"u": (3 + rng.uniform(-1, 1, 2)).tolist(), "y": [6.1, 6.4]} for _ in range(25)]
+    http.post(f"/sessions/{sid}/samples", json={"samples": rows})
+    page.goto(f"{server.url}/dashboard/sessions/{sid}")
+    ids = ["h1", "h2", "h3", "h4", "y1", "y2", "v1", "v2"]
+    page.wait_for_function("""(ids) => ids.every(id => {
+        const c = document.getElementById('plot-' + id);
+        return c && c.dataset.points === '25' && c.dataset.lastK === '24'; })""", arg=ids)
+    assert page.inner_text("#backend") == "quadruple_tank · ekf"
+    facts = page.inner_text("#facts")
+    assert all(f"h{i} [cm] (95 %)" in facts for i in range(1, 5))
+    assert page.locator("#plots canvas").count() == len(ids)
+    page.goto(f"{server.url}/dashboard")
+    row = page.locator(f'tr[data-session="{sid}"]')
+    row.wait_for()
+    assert row.locator("td").nth(1).inner_text() == "quadruple_tank"
+    assert row.locator("td").nth(5).inner_text().splitlines()[3].startswith("h4 ")
+    http.delete(f"/sessions/{sid}")
 
 
 def test_unknown_or_invalid_session_says_so(page, server):

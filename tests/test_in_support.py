@@ -78,11 +78,13 @@ def test_read_input_support_from_meta_or_the_spec_band():
 
 def meta_backend(model):
     """The service's meta_filter backend on ``model``, in this process (not loaded yet)."""
+    from plants import registry
     from service.core.backends import MetaBackend
     from service.core.metrics import Metrics
     from service.settings import Settings
 
-    return MetaBackend(Settings(model=model, zenoh=False), Metrics())
+    return MetaBackend(Settings(model=model, zenoh=False), Metrics(),
+                       registry.builtin("evaporator"), model)
 
 
 def test_a_model_with_a_malformed_support_does_not_load(models):

@@ -36,7 +36,7 @@ OPERATION_IDS = {
     ("post", "/dashboard/login"): "dashboard_login",
     ("get", "/dashboard/api/sessions"): "session_page",
     ("get", "/dashboard/api/view"): "session_view",
-    ("post", "/admin/model"): "swap_model",
+    ("post", "/admin/model"): "swap_model", ("get", "/plants"): "list_plants",
 }
 WRITES = {op for op, name in OPERATION_IDS.items()
           if name in ("create_session", "delete_session", "post_samples", "swap_model")}
@@ -122,7 +122,14 @@ def test_operation_ids_security_and_auth_errors_are_declared(keyed):
     assert schemas["SampleBatch"]["properties"]["samples"]["items"] == \
         {"$ref": "#/components/schemas/Sample"}
     assert schemas["Sample"]["required"] == ["u", "y"]
-    assert set(schemas["SessionCreate"]["properties"]) == {"backend", "params", "session_id"}
+    assert set(schemas["SessionCreate"]["properties"]) == {"plant", "backend", "params",
+                                                           "session_id"}
+    # the document is this service's: the classes it serves, their samples' lengths
+    plant = schemas["SessionCreate"]["properties"]["plant"]["anyOf"][0]
+    assert plant == {"type": "string", "enum": ["evaporator", "quadruple_tank"]}
+    sample = schemas["Sample"]["properties"]
+    assert (sample["u"]["minItems"], sample["u"]["maxItems"]) == (2, 2)  # both: 2 inputs
+    assert (sample["y"]["minItems"], sample["y"]["maxItems"]) == (1, 2)  # 1 and 2 outputs
 
 
 @pytest.mark.parametrize(("keys", "seed"), [(False, 1), (True, 1), (True, 2)],

@@ -56,9 +56,8 @@ CLASS_BACKENDS = ("ekf_augmented_all",)  # the default's, for classes other than
 
 def default_model(pc: PlantClass) -> Path:
     """The shipped model of a class: the evaporator's ``models/meta_filter.pt``, another
-    built-in class's ``checkpoints/<name>/meta_filter.pt`` (its training run's export)."""
-    return DEFAULT_MODEL if pc.name == "evaporator" else REPO / "checkpoints" / pc.name / \
-        "meta_filter.pt"
+    class's ``models/<name>.pt`` (where the service looks for it too)."""
+    return DEFAULT_MODEL if pc.name == "evaporator" else REPO / "models" / f"{pc.name}.pt"
 COVERAGE_Z = 1.96  # two-sided 95% interval of a Gaussian
 SPLIT_K = (50, 500)  # RMSE before/after these samples (the paper's ~50 s transient; n_ctx)
 LATE_K = 200  # RMSE before/after: how much the filter keeps identifying the plant late

@@ -7,13 +7,18 @@ consumer of every session's sample queue (see :mod:`service.core.batching`), whi
 serialises the steps of a session; the worker is the one thread the meta-filter engine (not
 thread-safe) is ever called from.
 
-- ``ekf``, ``ekf_augmented``: :class:`filters.ekf.EKF` / ``AugmentedEKF`` with the
-  session's 19 parameters (nominal by default). ``step_many`` steps them one by one.
-- ``meta_filter``: a stream of the TorchScript meta-filter engine; ``step_many`` is ONE batched
-  model call for all the sessions in it. The model learns the plant in context, so it takes
-  no parameters. If the model file is missing the service runs without it. Each of its
-  estimates carries ``in_support`` (:mod:`filters.support`: the input within the range the
-  model was trained on).
+A backend serves ONE plant class (SPEC 11.2: ``Backend.plant``); the registry holds, for
+each class the service serves, its two EKF backends and, where its model file loads, its
+meta-filter backend, so that one micro-batched call never mixes classes.
+
+- ``ekf``, ``ekf_augmented``: :class:`filters.ekf.EKF` / ``AugmentedEKF`` of the class with
+  the session's parameters (nominal by default). ``step_many`` steps them one by one.
+- ``meta_filter``: a stream of the class's TorchScript meta-filter engine; ``step_many`` is
+  ONE batched model call for all the sessions in it. The model learns the plant in context,
+  so it takes no parameters. A class whose model file is missing is served without it; a
+  model of another class, or of the class as it was declared before a change (its
+  fingerprint), is refused. Each of its estimates carries ``in_support``
+  (:mod:`filters.support`: the input within the range the model was trained on).
 
 Every backend can ``snapshot`` a filter (plain data: numbers and numpy arrays, taken on the
 event loop between rounds) and ``restore`` filters from such snapshots (worker thread): the
@@ -37,7 +42,7 @@ import numpy as np
 
 from filters.base import Estimate
 from filters.support import InputSupport, read_input_support
-from plants import evaporator as plant
+from plants.declaration import PlantClass
 from service.core import swap
 from service.core.errors import (
     InvalidParamsError,
@@ -46,6 +51,7 @@ from service.core.errors import (
     UnknownBackendError,
 )
 from service.core.metrics import Metrics
+from service.core.plants import ServedPlants
 from service.core.swap import SwapInProgressError
 from service.settings import Settings
 
@@ -67,6 +73,7 @@ class Backend:
     """
 
     name: str
+    plant: PlantClass  # the class it serves
     n_ctx: int | None = None
     window_s: float = 0.0
     max_batch: int = 256
@@ -74,21 +81,28 @@ class Backend:
     inline = False  # step on the event loop itself (for steps of microseconds)
     input_support: InputSupport | None = None  # meta_filter: the inputs its model knows
 
-    def __init__(self, metrics: Metrics):
+    def __init__(self, metrics: Metrics, plant: PlantClass):
         self.metrics = metrics
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"evap-{self.name}")
+        self.plant = plant
+        self.executor = ThreadPoolExecutor(max_workers=1,
+                                           thread_name_prefix=f"evap-{plant.name}-{self.name}")
         # Labelled children looked up once: labels() costs more than a step of an EKF.
         self._step_seconds = metrics.step_seconds.labels(backend=self.name)
         self._batch_size = metrics.batch_size.labels(backend=self.name)
         self.samples = {t: metrics.samples.labels(backend=self.name, transport=t)
                         for t in ("http", "zenoh")}
 
+    @property
+    def key(self) -> tuple[str, str]:
+        """(plant class, backend name): what the registry and the batchers know it by."""
+        return self.plant.name, self.name
+
     def check_params(self, params: dict[str, float] | None) -> np.ndarray | None:
         """Validated parameters (raises :class:`InvalidParamsError`); runs on the event loop."""
         raise NotImplementedError
 
     def params_dict(self, p: np.ndarray | None) -> dict[str, float] | None:
-        return None if p is None else dict(zip(plant.PARAM_NAMES, p.tolist(), strict=True))
+        return None if p is None else dict(zip(self.plant.param_names, p.tolist(), strict=True))
 
     def open(self, p: np.ndarray | None) -> Any:  # worker thread
         raise NotImplementedError
@@ -123,7 +137,7 @@ class Backend:
         return None
 
     def step_many(self, filters: list, U: np.ndarray, Y: np.ndarray) -> list:  # worker thread
-        """``U`` (B, 2), ``Y`` (B, 1): one sample for each of B distinct filters; result i is
+        """``U`` (B, nu), ``Y`` (B, ny): one sample for each of B distinct filters; result i is
         the :class:`Estimate` of filter i or the exception that left it unchanged."""
         raise NotImplementedError
 
@@ -148,34 +162,34 @@ class EKFBackend(Backend):
 
     inline = True
 
-    def __init__(self, name: str, metrics: Metrics):
+    def __init__(self, name: str, metrics: Metrics, plant: PlantClass):
         from filters import ekf  # CasADi import and jit compile happen once, here
 
         self.name = name
         self._cls = ekf.EKF if name == "ekf" else ekf.AugmentedEKF
-        super().__init__(metrics)
+        super().__init__(metrics, plant)
 
     def check_params(self, params):
         try:
-            return plant.param_vector(params)
+            return self.plant.param_vector(params)
         except ValueError as exc:
             raise InvalidParamsError(str(exc)) from None
 
     def open(self, p):
-        return self._cls(p)
+        return self._cls(p, plant=self.plant)
 
     def snapshot(self, f):
         return f.state()
 
     def check_state(self, state):
-        nx = 2 if self.name == "ekf" else 3
+        nx = self.plant.nx + (0 if self.name == "ekf" else len(self.plant.augment))
         x, P, post = (np.asarray(state[key]) for key in ("x", "P", "post"))
         if not (int(state["k"]) >= 0 and x.shape == (nx,) and P.shape == (nx, nx)
                 and post.shape == (nx + nx * nx,)):
             raise ValueError(f"a {self.name} state of shapes x {x.shape}, P {P.shape}")
 
     def restore(self, p, state):
-        f = self._cls(p)
+        f = self._cls(p, plant=self.plant)
         f.set_state(state)
         return f
 
@@ -213,8 +227,10 @@ class MetaBackend(Backend):
 
     name = "meta_filter"
 
-    def __init__(self, settings: Settings, metrics: Metrics):
-        super().__init__(metrics)
+    def __init__(self, settings: Settings, metrics: Metrics, plant: PlantClass,
+                 path: Path | None):
+        super().__init__(metrics, plant)
+        self.path = path  # the model file it loads at start
         self.window_s = settings.microbatch_ms / 1000.0
         self.max_batch = settings.max_microbatch
         self.per_session = 16
@@ -224,18 +240,20 @@ class MetaBackend(Backend):
         self._settings = settings
 
     def new_engine(self, path: Path):
-        """A new engine on ``path`` with its input support (any thread: a new object)."""
+        """A new engine on ``path`` with its input support (any thread: a new object);
+        ``ValueError`` if its model is not of this backend's class as declared now."""
         from filters import meta
 
         self._capacity_error = meta.CapacityError
         engine = meta.MetaFilterEngine(path, max_streams=self._settings.max_sessions,
                                        threads=self._settings.threads,
                                        kv_bf16=self._settings.kv_cache == "bfloat16")
-        engine.input_support = read_input_support(engine.meta)
+        meta.check_model_class(engine.meta, self.plant)
+        engine.input_support = read_input_support(engine.meta, self.plant)
         return engine
 
     def load(self, path: Path | None = None) -> None:  # worker thread
-        self.engine = self.new_engine(path or self._settings.model)
+        self.engine = self.new_engine(path or self.path)
         self.n_ctx = int(self.engine.n_ctx)
         self.input_support = self.engine.input_support
 
@@ -322,37 +340,60 @@ class MetaBackend(Backend):
 
 
 class Backends:
-    """The registry: name -> :class:`Backend`; the meta-filter only if its model loaded."""
+    """The registry: (plant class, name) -> :class:`Backend`; a class's meta-filter only if
+    its model loaded. ``model``, ``model_loaded`` and ``model_error`` speak of the default
+    class's model (what /readyz waits for); ``model_errors`` of each class's."""
 
-    def __init__(self, settings: Settings, metrics: Metrics):
+    def __init__(self, settings: Settings, metrics: Metrics, plants: ServedPlants):
         self.settings = settings
         self.metrics = metrics
-        self._by_name: dict[str, Backend] = {}
-        self.model_error: str | None = "not loaded yet"
+        self.plants = plants
+        self._by_key: dict[tuple[str, str], Backend] = {}
+        self.model_errors: dict[str, str | None] = dict.fromkeys(plants.names(),
+                                                                 "not loaded yet")
         self._swap: asyncio.Task | None = None  # the swap in progress
+        self._warming: list = []
 
     async def start(self, loop) -> None:
-        """Build the EKF backends (warming their compiled step) and try to load the model."""
-        for name in ("ekf", "ekf_augmented"):
-            b = EKFBackend(name, self.metrics)
-            await loop.run_in_executor(b.executor, b.open, None)  # jit compile now, not later
-            self._by_name[name] = b
-        meta = MetaBackend(self.settings, self.metrics)
-        if not self.settings.model.is_file():
-            self.model_error = f"model file {self.settings.model} not found"
+        """Build each class's EKF backends (warming their compiled step: the default
+        class's before the start goes on, the others' in their workers meanwhile) and try to
+        load each class's model."""
+        for pc in self.plants.classes.values():
+            for name in ("ekf", "ekf_augmented"):
+                b = EKFBackend(name, self.metrics, pc)
+                warm = loop.run_in_executor(b.executor, b.open, None)  # jit compile now
+                if pc.name == self.plants.default:
+                    await warm
+                else:  # a failure shows at its first session's open
+                    warm.add_done_callback(lambda f: f.cancelled() or f.exception())
+                    self._warming.append(warm)
+                self._by_key[b.key] = b
+            await self._load_model(loop, pc)
+
+    async def _load_model(self, loop, pc: PlantClass) -> None:
+        path = self.plants.models.get(pc.name)
+        meta = MetaBackend(self.settings, self.metrics, pc, path)
+        if path is None or not path.is_file():
+            error = f"model file {path} not found"
         else:
             try:
                 await loop.run_in_executor(meta.executor, meta.load)
-                self.model_error = None
+                error = None
             except Exception as exc:  # a broken model file must not stop the EKF backends
-                self.model_error = f"cannot load {self.settings.model}: {exc}"
-        if self.model_error is None:
-            self._by_name[meta.name] = meta
-            log.info("meta_filter model loaded from %s (n_ctx=%s)", self.settings.model,
+                error = f"cannot load {path}: {exc}"
+        self.model_errors[pc.name] = error
+        if error is None:
+            self._by_key[meta.key] = meta
+            log.info("meta_filter model of %s loaded from %s (n_ctx=%s)", pc.name, path,
                      meta.n_ctx)
         else:
             meta.shutdown()
-            log.warning("meta_filter backend unavailable: %s", self.model_error)
+            log.log(logging.WARNING if pc.name == self.plants.default else logging.INFO,
+                    "meta_filter backend of %s unavailable: %s", pc.name, error)
+
+    @property
+    def model_error(self) -> str | None:
+        return self.model_errors[self.plants.default]
 
     @property
     def model_loaded(self) -> bool:
@@ -360,21 +401,33 @@ class Backends:
 
     @property
     def model(self) -> dict | None:
-        """The model that answers new ``meta_filter`` sessions (digest, path, training)."""
-        meta = self._by_name.get("meta_filter")
+        """The model that answers new ``meta_filter`` sessions of the default class."""
+        return self.model_of(self.plants.default)
+
+    def model_of(self, plant: str) -> dict | None:
+        """The model that answers new ``meta_filter`` sessions of ``plant`` (digest, path,
+        training), None without one."""
+        meta = self._by_key.get((plant, "meta_filter"))
         return meta.model if meta is not None else None
+
+    def names(self, plant: str) -> list[str]:
+        """The backends that serve ``plant``."""
+        return [n for (p, n) in self._by_key if p == plant]
 
     @property
     def swapping(self) -> bool:
         return self._swap is not None
 
-    async def swap_model(self, path: Path) -> dict:
-        """Swap the meta-filter's model for the file at ``path`` under load
-        (:func:`service.core.swap.swap_model`); one swap at a time."""
-        meta = self._by_name.get("meta_filter")
+    async def swap_model(self, path: Path, plant: str | None = None) -> dict:
+        """Swap the meta-filter model of class ``plant`` (default: the default class) for
+        the file at ``path`` under load (:func:`service.core.swap.swap_model`); one swap at a
+        time."""
+        pc = self.plants.get(plant)
+        meta = self._by_key.get((pc.name, "meta_filter"))
         if meta is None:
-            raise ModelNotLoadedError("no meta_filter model is running to swap: start the "
-                                      f"service with one ({self.model_error})")
+            raise ModelNotLoadedError(f"no meta_filter model of {pc.name} is running to swap: "
+                                      f"start the service with one "
+                                      f"({self.model_errors[pc.name]})")
         if self._swap is not None:
             raise SwapInProgressError("a model swap is in progress; try again once it is done")
         self._swap = asyncio.current_task()
@@ -383,20 +436,27 @@ class Backends:
         finally:
             self._swap = None
 
-    def get(self, name: str | None) -> Backend:
+    def get(self, name: str | None, plant: str | None = None) -> Backend:
+        """The backend ``name`` (None: EVAP_DEFAULT_BACKEND) of class ``plant`` (None: the
+        default class); raises what the client should hear."""
+        pc = self.plants.get(plant)
         name = name or self.settings.default_backend
-        if name in self._by_name:
-            return self._by_name[name]
+        b = self._by_key.get((pc.name, name))
+        if b is not None:
+            return b
         if name == "meta_filter":
-            raise ModelNotLoadedError(f"backend 'meta_filter' is unavailable: {self.model_error}")
+            raise ModelNotLoadedError(f"backend 'meta_filter' of the plant class {pc.name!r} "
+                                      f"is unavailable: {self.model_errors[pc.name]}")
         raise UnknownBackendError(f"unknown backend {name!r}; known: {', '.join(BACKEND_NAMES)}")
 
-    def find(self, name: str) -> Backend | None:
-        return self._by_name.get(name)
+    def find(self, name: str, plant: str | None = None) -> Backend | None:
+        return self._by_key.get((plant or self.plants.default, name))
 
     def all(self) -> list[Backend]:
-        return list(self._by_name.values())
+        return list(self._by_key.values())
 
     def shutdown(self) -> None:
-        for b in self._by_name.values():
+        for w in self._warming:
+            w.cancel()
+        for b in self._by_key.values():
             b.shutdown()

@@ -47,6 +47,12 @@ class UnknownBackendError(EvapError):
     status, kind = 422, "unknown_backend"
 
 
+class UnknownPlantError(EvapError):
+    """A plant class the service does not serve (EVAP_PLANTS)."""
+
+    status, kind = 422, "unknown_plant"
+
+
 class InvalidParamsError(EvapError):
     """Unknown, non-finite or non-positive parameters, or parameters a backend does not take."""
 

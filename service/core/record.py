@@ -1,11 +1,11 @@
 """A session's state as plain data, and its encoding for a store.
 
-A :class:`SessionRecord` holds what a session needs to continue: its id, tenant, backend and
-parameters, ``k``, times and counters, the last estimate, the ring of its last samples and
-estimates (what the dashboard plots) and its filter's snapshot (``Backend.snapshot``: numbers
-and numpy arrays). :func:`encode` turns it into a JSON header and one blob of the arrays' raw
-bytes (float64 stays bit for bit); :func:`decode` checks every length and shape on the way
-back and raises :class:`RecordError` saying what is wrong.
+A :class:`SessionRecord` holds what a session needs to continue: its id, tenant, plant
+class, backend and parameters, ``k``, times and counters, the last estimate, the ring of its
+last samples and estimates (what the dashboard plots) and its filter's snapshot
+(``Backend.snapshot``: numbers and numpy arrays). :func:`encode` turns it into a JSON header
+and one blob of the arrays' raw bytes (float64 stays bit for bit); :func:`decode` checks
+every length and shape on the way back and raises :class:`RecordError` saying what is wrong.
 
 Most of a record is rows of samples: the ring (what the dashboard plots) and, for the
 meta-filter, its window of raw samples, one row per sample, the newest at ``k``. Between two
@@ -41,12 +41,13 @@ class SessionRecord:
     last_seen_at: float
     n_outside_support: int
     last: dict | None  # the last estimate: k, x_hat, x_std (arrays), in_support
-    ring: np.ndarray  # (m, 8) the last samples and estimates, oldest first
+    ring: np.ndarray  # (m, columns) the last samples and estimates, oldest first
     filter: dict[str, Any]  # the backend's snapshot of the filter
     snapshot_at: float  # Unix time the state was copied
     model_digest: str | None = None  # the model that served it (meta_filter)
     tenant: str | None = None
     extra: dict = field(default_factory=dict)  # room for later fields (kept, not read)
+    plant: str = "evaporator"  # its class (records from before classes: the evaporator's)
 
 
 # dtype -> its name: ``dtype.name`` is computed anew at each call (about 6 us, measured), and
@@ -121,6 +122,7 @@ def encode(rec: SessionRecord) -> tuple[str, bytes]:
     offset = [0]
     header = _pack({f: getattr(rec, f) for f in _FIELDS}, blobs, offset)
     header["schema"] = SCHEMA_VERSION
+    header["plant"] = rec.plant
     return json.dumps(header, separators=(",", ":")), b"".join(blobs)
 
 
@@ -141,21 +143,26 @@ def decode(session_id: str, tenant: str | None, backend: str, k: int, snapshot_a
     except RecordError as exc:
         raise RecordError(f"session {session_id!r}: {exc}") from None
     ring = v["ring"]
-    if not (isinstance(ring, np.ndarray) and ring.ndim == 2 and ring.shape[1] == 8):
-        raise RecordError(f"session {session_id!r}: its ring is not an (m, 8) array")
+    if not (isinstance(ring, np.ndarray) and ring.ndim == 2 and ring.shape[1] >= 4):
+        raise RecordError(f"session {session_id!r}: its ring is not an (m, columns) array")
+    plant = h.get("plant", "evaporator")
+    if not isinstance(plant, str):
+        raise RecordError(f"session {session_id!r}: its plant class is not a name")
     return SessionRecord(session_id=session_id, backend=backend, k=int(k),
                          params=v["params"], created_at=float(v["created_at"]),
                          last_seen_at=float(v["last_seen_at"]),
                          n_outside_support=int(v["n_outside_support"]), last=v["last"],
                          ring=ring, filter=v["filter"], snapshot_at=float(snapshot_at),
-                         model_digest=model_digest, tenant=tenant, extra=v["extra"])
+                         model_digest=model_digest, tenant=tenant, extra=v["extra"],
+                         plant=plant)
 
 
 # --- rows: the arrays that grow by one row per sample ----------------------------------------
-# (path in the record, columns): the ring, and the meta-filter's window of raw samples
-# (MetaFilterEngine.state_of's "recent"). Each ends at the record's k: its row j is sample
-# k - len + 1 + j, and a row never changes once the sample is applied.
-ROLLING = (("ring", 8), ("filter.recent", 3))
+# The paths in the record: the ring, and the meta-filter's window of raw samples
+# (MetaFilterEngine.state_of's "recent"); their columns are the class's. Each ends at the
+# record's k: its row j is sample k - len + 1 + j, and a row never changes once the sample is
+# applied.
+ROLLING = ("ring", "filter.recent")
 
 
 @dataclass
@@ -203,10 +210,11 @@ def split(rec: SessionRecord) -> tuple[SessionRecord, Rows]:
     """The record without its rolling arrays (each left with 0 rows) and those arrays. An
     array that is not 2-D float64 of its columns stays in the record."""
     layout, parts, taken = [], [], {}
-    for path, cols in ROLLING:
+    for path in ROLLING:
         a = _get(rec, path)
         if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 2 \
-                and a.shape[1] == cols:
+                and a.shape[1] >= 1:
+            cols = a.shape[1]
             layout.append((path, cols, len(a)))
             parts.append(a)
             taken[path] = np.zeros((0, cols))
@@ -231,8 +239,7 @@ def join(base: SessionRecord, layout: list, ks: np.ndarray, block: np.ndarray) -
     ascending; ``block``: the rows). :class:`RecordError` if a row it needs is missing."""
     sid = base.session_id
     layout = parse_layout(sid, layout)
-    known = dict(ROLLING)
-    if any(known.get(p) != c or n < 0 for p, c, n in layout) or \
+    if any(p not in ROLLING or c < 1 or n < 0 for p, c, n in layout) or \
             block.shape[1] != sum(c for _, c, _ in layout):
         raise RecordError(f"session {sid!r}: its row layout {layout} is not this service's")
     n = max((n for _, _, n in layout), default=0)

@@ -60,11 +60,12 @@ class Registry:
 
     def page(self, offset: int, limit: int, query: str = "",
              scope: str | None = None) -> tuple[int, list[Session]]:
-        """Sessions of ``scope`` in creation order whose id or backend contains ``query``
-        (any case): their number and the ``limit`` of them from ``offset``."""
+        """Sessions of ``scope`` in creation order whose id, plant class or backend contains
+        ``query`` (any case): their number and the ``limit`` of them from ``offset``."""
         q = query.lower()
         mine = self._sessions.values() if scope is None else \
             [s for s in self._sessions.values() if in_scope(s.id, scope)]
-        matched = [s for s in mine if q in s.id.lower() or q in s.backend.name] if q \
+        matched = [s for s in mine if q in s.id.lower() or q in s.backend.name
+                   or q in s.backend.plant.name] if q \
             else list(mine)
         return len(matched), matched[offset:offset + limit]

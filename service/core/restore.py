@@ -35,22 +35,24 @@ def check_records(store: SessionStore, records: list[SessionRecord]) -> list[str
         problems.append(f"{len(records)} sessions, more than EVAP_MAX_SESSIONS="
                         f"{store.settings.max_sessions}")
     for rec in records:
-        b = store.backends.find(rec.backend)
+        b = store.backends.find(rec.backend, rec.plant)
         if b is None:
             continue
         try:
             b.check_params(b.params_dict(rec.params))
             b.check_state(rec.filter)
+            Ring.of(1, b.plant).from_rows(rec.ring[:0])  # the ring has the class's columns
         except (EvapError, ValueError, KeyError, TypeError) as exc:
-            problems.append(f"session {rec.session_id!r} ({rec.backend}): "
+            problems.append(f"session {rec.session_id!r} ({rec.plant}, {rec.backend}): "
                             f"{getattr(exc, 'detail', exc)}")
     return problems
 
 
 def session_of(rec: SessionRecord, b: Backend, clean: bool) -> Session:
-    """The session a record describes, without its filter (restored next)."""
+    """The session a record describes, without its filter (restored next); ``ValueError``
+    if its ring is not of its class."""
     s = Session(rec.session_id, b, rec.params,
-                Ring.from_array(b.n_ctx or DEFAULT_WINDOW, rec.ring),
+                Ring.of(b.n_ctx or DEFAULT_WINDOW, b.plant).from_rows(rec.ring),
                 created_at=rec.created_at, last_seen_at=rec.last_seen_at, k=rec.k,
                 n_outside_support=rec.n_outside_support)
     stamp = rec.extra.get("stamp") if isinstance(rec.extra, dict) else None
@@ -73,20 +75,19 @@ async def restore(store: SessionStore, records: list[SessionRecord], clean: bool
     loop = asyncio.get_running_loop()
     p = store.restore_progress
     p.update(total=len(records), restored=0, unavailable=0, failed=0)
-    todo: dict[str, list[tuple[Session, SessionRecord]]] = {}
+    todo: dict[Backend, list[tuple[Session, SessionRecord]]] = {}
     for rec in records:
-        b = store.backends.find(rec.backend)
+        b = store.backends.find(rec.backend, rec.plant)
         if b is None:  # kept in the store, untouched, for a start with that backend
             p["unavailable"] += 1
-            log.warning("session %r not restored: backend %s is unavailable", rec.session_id,
-                        rec.backend)
+            log.warning("session %r not restored: backend %s of the plant class %s is "
+                        "unavailable", rec.session_id, rec.backend, rec.plant)
             continue
         s = session_of(rec, b, clean)
         s.open_task = loop.create_future()
         store.add(s)
-        todo.setdefault(b.name, []).append((s, rec))
-    for name, pairs in todo.items():
-        b = store.backends.get(name)
+        todo.setdefault(b, []).append((s, rec))
+    for b, pairs in todo.items():
         for c in range(0, len(pairs), chunk):
             part = pairs[c:c + chunk]
             filters = await loop.run_in_executor(
@@ -112,4 +113,4 @@ def _restored(store: SessionStore, s: Session, f) -> None:
         s.backend.executor.submit(s.backend.close, f)
         return
     s.filter = f
-    store.batchers[s.backend.name].notify(s)
+    store.batchers[s.backend.key].notify(s)

@@ -1,4 +1,4 @@
-"""One session's state: its backend and filter, its queue, its window of samples.
+"""One session's state: its backend (of its class) and filter, its queue, its samples.
 
 A :class:`Session` holds its backend and parameters, its filter (opened in the backend's
 worker thread), the FIFO of queued sample jobs, the sample counter ``k`` (index of the last
@@ -29,44 +29,64 @@ RATE_WINDOW_S = 10  # the sample rate is measured over the last 10 s
 
 
 class Ring:
-    """The last ``n`` samples and their estimates in a preallocated (n, 8) array, one row
-    ``(u1, u2, y, x1, x2, std1, std2, in_support)``; ``in_support`` is 1, 0 or NaN (the
-    backend does not say). 32 KB per session at n = 500."""
+    """The last ``n`` samples and their estimates in a preallocated (n, nu + ny + 2 nx + 1)
+    array, one row ``(u..., y..., x_hat..., x_std..., in_support)`` for the session's class;
+    ``in_support`` is 1, 0 or NaN (the backend does not say). 32 KB per session at n = 500
+    for the evaporator (8 columns)."""
 
-    COLUMNS = 8
-
-    def __init__(self, n: int):
-        self._a = np.zeros((n, self.COLUMNS))
+    def __init__(self, n: int, nu: int, ny: int, nx: int):
+        self.nu, self.ny, self.nx = nu, ny, nx
+        self._a = np.zeros((n, self.columns(nu, ny, nx)))
         self._count = 0
+        self._y = slice(nu, nu + ny)
+        self._x = slice(nu + ny, nu + ny + nx)
+        self._s = slice(nu + ny + nx, nu + ny + 2 * nx)
+
+    @staticmethod
+    def columns(nu: int, ny: int, nx: int) -> int:
+        return nu + ny + 2 * nx + 1
+
+    @classmethod
+    def of(cls, n: int, pc) -> Ring:
+        """A ring for a session of class ``pc`` (a :class:`plants.declaration.PlantClass`)."""
+        return cls(n, pc.nu, pc.ny, pc.nx)
 
     def push(self, u: np.ndarray, y: np.ndarray, est: Estimate) -> None:
         row = self._a[self._count % len(self._a)]
-        row[:2], row[2], row[3:5], row[5:7] = u, y[0], est.x_hat, est.x_std
-        row[7] = np.nan if est.in_support is None else float(est.in_support)
+        row[:self.nu], row[self._y], row[self._x], row[self._s] = u, y, est.x_hat, est.x_std
+        row[-1] = np.nan if est.in_support is None else float(est.in_support)
         self._count += 1
 
     def __len__(self) -> int:
         return min(self._count, len(self._a))
 
     def array(self) -> np.ndarray:
-        """(len, 8) copy, oldest first."""
+        """(len, columns) copy, oldest first."""
         n, i = len(self._a), self._count % len(self._a)
         if self._count < n:
             return self._a[:self._count].copy()
         return np.concatenate((self._a[i:], self._a[:i]))  # (np.roll: the same, 2x slower)
 
+    def split(self, a: np.ndarray) -> dict[str, np.ndarray]:
+        """Rows of :meth:`array` (or :meth:`last`) by column group: u, y, x_hat, x_std,
+        in_support."""
+        return {"u": a[..., :self.nu], "y": a[..., self._y], "x_hat": a[..., self._x],
+                "x_std": a[..., self._s], "in_support": a[..., -1]}
+
     def last(self) -> np.ndarray:
-        """The newest row (8,) (a view); only when ``len(self) > 0``."""
+        """The newest row (a view); only when ``len(self) > 0``."""
         return self._a[(self._count - 1) % len(self._a)]
 
-    @classmethod
-    def from_array(cls, n: int, rows: np.ndarray) -> Ring:
-        """A ring of length n holding ``rows`` (m, 8), oldest first (its latest n if m > n)."""
-        ring = cls(n)
-        rows = rows[-n:]
-        ring._a[:len(rows)] = rows
-        ring._count = len(rows)
-        return ring
+    def from_rows(self, rows: np.ndarray) -> Ring:
+        """This (empty) ring holding ``rows`` (m, columns), oldest first (its latest n if
+        m > n); ``ValueError`` if their columns are not this ring's."""
+        if rows.ndim != 2 or rows.shape[1] != self._a.shape[1]:
+            raise ValueError(f"a ring of shape {rows.shape}; this class's has "
+                             f"{self._a.shape[1]} columns")
+        rows = rows[-len(self._a):]
+        self._a[:len(rows)] = rows
+        self._count = len(rows)
+        return self
 
 
 class RateMeter:
@@ -111,7 +131,7 @@ class RateMeter:
 @dataclass(eq=False)
 class Session:
     id: str
-    backend: Backend
+    backend: Backend  # of the session's plant class: backend.plant
     params: np.ndarray | None
     window: Ring
     created_at: float = field(default_factory=time.time)
@@ -156,7 +176,8 @@ class Session:
             "k": self.last.k, "x_hat": self.last.x_hat, "x_std": self.last.x_std,
             "in_support": self.last.in_support}
         return SessionRecord(
-            session_id=self.id, backend=self.backend.name, k=self.k, params=self.params,
+            session_id=self.id, backend=self.backend.name, plant=self.backend.plant.name,
+            k=self.k, params=self.params,
             created_at=self.created_at, last_seen_at=self.last_seen_at,
             n_outside_support=self.n_outside_support, last=last, ring=self.window.array(),
             filter=self.backend.snapshot(self.filter), snapshot_at=now,

@@ -25,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from filters.base import Estimate
+from plants.declaration import PlantClass
 from service.core.backends import Backends
 from service.core.batching import Job, MicroBatcher, Outcome
 from service.core.errors import (
@@ -61,7 +62,8 @@ class SessionStore(Registry):
         self.close_listeners: list[Callable[[Session], None]] = []
         self._outside = {b.name: metrics.outside_support.labels(backend=b.name)
                          for b in backends.all()}
-        self.batchers = {b.name: MicroBatcher(b, metrics, self._estimated)
+        # one batcher per (class, backend): a round never mixes classes
+        self.batchers = {b.key: MicroBatcher(b, metrics, self._estimated)
                          for b in backends.all()}
         self._closing = False
         self.placement: Placement = LocalPlacement()  # who owns a session (SPEC 9)
@@ -84,13 +86,14 @@ class SessionStore(Registry):
 
     # --- creation and lookup ------------------------------------------------------------
     def create(self, backend: str | None = None, params: dict | None = None,
-               session_id: str | None = None, tenant: str | None = None) -> Session:
-        """Register a session now (so samples can queue on it) and open its filter in the
-        background; ``await store.opened(session)`` to know it is open. With ``tenant``, the
-        id is ``<tenant>.<session_id or uuid4 hex>``."""
+               session_id: str | None = None, tenant: str | None = None,
+               plant: str | None = None) -> Session:
+        """Register a session of class ``plant`` (None: EVAP_DEFAULT_PLANT) now (so samples
+        can queue on it) and open its filter in the background; ``await store.opened(session)``
+        to know it is open. With ``tenant``, the id is ``<tenant>.<session_id or uuid4 hex>``."""
         if self._closing:
             raise ShuttingDownError("the service is shutting down")
-        b = self.backends.get(backend)
+        b = self.backends.get(backend, plant)
         p = b.check_params(params)
         sid = namespaced(tenant, session_id or uuid.uuid4().hex)
         if len(sid) > MAX_SESSION_ID:
@@ -103,7 +106,7 @@ class SessionStore(Registry):
             if len(self._sessions) >= self.settings.max_sessions:
                 raise TooManySessionsError(f"{self.settings.max_sessions} sessions are open (the "
                                       "maximum): delete one or wait for idle eviction")
-        s = Session(sid, b, p, Ring(b.n_ctx or DEFAULT_WINDOW))
+        s = Session(sid, b, p, Ring.of(b.n_ctx or DEFAULT_WINDOW, b.plant))
         self.add(s)
         s.open_task = asyncio.get_running_loop().create_task(self._open(s))
         s.open_task.add_done_callback(_retrieve)
@@ -127,20 +130,30 @@ class SessionStore(Registry):
             loop.run_in_executor(s.backend.executor, s.backend.close, f)
             raise s.closed_error()
         s.filter = f
-        self.batchers[s.backend.name].notify(s)
+        self.batchers[s.backend.key].notify(s)
 
-    def get_or_create(self, sid: str) -> Session:
-        """The session ``sid``, created with the default backend if unknown (Zenoh path)."""
+    def get_or_create(self, sid: str, plant: str | None = None, backend: str | None = None,
+                      U: np.ndarray | None = None, Y: np.ndarray | None = None) -> Session:
+        """The session ``sid``; if unknown, created with ``plant`` and ``backend`` (None: the
+        defaults), as a Zenoh sample may carry them, unless the samples ``U``, ``Y`` that
+        would be its first are not of that class's lengths (:class:`InvalidInputError`: no
+        session is created)."""
         s = self._sessions.get(sid)
-        return s if s is not None else self.create(session_id=sid)
+        if s is not None:
+            return s
+        if U is not None:
+            check_lengths(self.backends.get(backend, plant).plant, sid, U, Y)
+        return self.create(backend, session_id=sid, plant=plant)
 
     # --- samples ------------------------------------------------------------------------
     def submit(self, s: Session, U: np.ndarray, Y: np.ndarray, transport: str,
                outcome: Outcome | None = None) -> Job:
-        """Queue samples ``U`` (n, 2), ``Y`` (n, 1) on ``s`` in arrival order; returns the job,
-        whose ``future`` is ``outcome`` or, by default, a new asyncio future to await."""
+        """Queue samples ``U`` (n, nu), ``Y`` (n, ny) of the session's class on ``s`` in
+        arrival order; returns the job, whose ``future`` is ``outcome`` or, by default, a new
+        asyncio future to await."""
         if s.closed:
             raise s.closed_error()
+        check_lengths(s.backend.plant, s.id, U, Y)
         n = len(U)
         if n > self.settings.max_batch_samples:
             raise BatchTooLargeError(f"{n} samples in one request; at most "
@@ -156,7 +169,7 @@ class SessionStore(Registry):
         # Even an inline backend steps in the batcher's next round, not here: the samples of
         # other sessions that arrive meanwhile share it (a Zenoh burst, concurrent POSTs),
         # which measured 1.3-1.5x the EKF's throughput of stepping each request at once.
-        self.batchers[s.backend.name].notify(s)
+        self.batchers[s.backend.key].notify(s)
         return job
 
     @property
@@ -202,7 +215,7 @@ class SessionStore(Registry):
         if self._sessions.get(s.id) is s:
             del self._sessions[s.id]
         self.metrics.sessions.labels(backend=s.backend.name).dec()
-        batcher = self.batchers.get(s.backend.name)
+        batcher = self.batchers.get(s.backend.key)
         if batcher is not None:
             batcher.discard(s)
         s.queue.fail_all(err or s.closed_error())
@@ -238,6 +251,28 @@ class SessionStore(Registry):
         for s in list(self._sessions.values()):
             self._remove(s, "closed: the service shut down",
                          ShuttingDownError("the service shut down"))
+
+
+def check_lengths(pc: PlantClass, sid: str, U: np.ndarray, Y: np.ndarray) -> None:
+    """:class:`InvalidInputError` naming the lengths unless every sample's ``u`` and ``y``
+    have those of class ``pc``, session ``sid``'s."""
+    for key, a, want, names in (("u", U, pc.nu, pc.inputs), ("y", Y, pc.ny, pc.outputs)):
+        if a.shape[1:] != (want,):
+            got = a.shape[1] if a.ndim == 2 else "varying numbers of"
+            listed = ", ".join(f"{v.name} [{v.unit}]" if v.unit else v.name for v in names)
+            raise InvalidInputError(f"{key}: {got} values per sample; session {sid!r} is of "
+                                    f"the plant class {pc.name!r}, whose {key} has {want} "
+                                    f"({listed})")
+
+
+def check_tags(s: Session, plant: str | None, backend: str | None) -> None:
+    """:class:`InvalidInputError` if a sample names a class or backend that is not its
+    session's (they choose what a Zenoh sample creates; they never change a session)."""
+    for what, named, own in (("plant", plant, s.backend.plant.name),
+                             ("backend", backend, s.backend.name)):
+        if named is not None and named != own:
+            raise InvalidInputError(f"{what}: the sample names {named!r}, session {s.id!r} "
+                                    f"is of the {what} {own!r}")
 
 
 def _retrieve(fut: asyncio.Future) -> None:

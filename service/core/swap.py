@@ -18,7 +18,6 @@ from typing import Any, Protocol
 import numpy as np
 
 from filters.base import Estimate
-from plants import evaporator as plant
 from service.core.errors import EvapError
 
 log = logging.getLogger("evap.backends")
@@ -44,6 +43,7 @@ class MetaBackend(Protocol):
     old_engine: Any  # during a swap: the engine the unmoved sessions are on
     handles: set  # the open sessions' handles: ``current`` is (engine, stream)
     input_support: Any
+    plant: Any  # its class (plants.declaration.PlantClass)
     executor: Executor  # its one worker thread
 
     @property
@@ -91,8 +91,9 @@ def prepare(meta: MetaBackend, path: Path):  # a thread of its own: loading must
             "sessions' windows cannot carry over; restart the service with it instead")
     stream = engine.open()
     try:
-        u = np.array([plant.U_S], dtype=np.float64)
-        y = np.array([[plant.X_S[1]]], dtype=np.float64)
+        pc = meta.plant  # the nominal plant at rest: u_s, and y of x_s
+        u = np.array([pc.u_s], dtype=np.float64)
+        y = np.array([pc.output(pc.x_s, pc.u_s, pc.nominal)], dtype=np.float64)
         r = engine.step_many([stream], u, y)[0]
     finally:
         engine.close(stream)

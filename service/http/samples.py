@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import asyncio
 
-from service.core.sessions import SessionStore
+from service.core.sessions import SessionStore, check_tags
 from service.wire.codec import estimate_dict, parse_samples
 
 # A body this large (about 400 samples) takes a few milliseconds to parse: it is parsed in a
@@ -24,10 +24,12 @@ async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
     ``scope``: the caller's (its access was checked before: a writer)."""
     store.intake.check()
     most = store.settings.max_batch_samples
-    U, Y, batch = parse_samples(raw, most) if len(raw) < PARSE_OFF_LOOP_BYTES else \
+    s = store.get(session_id, scope)  # an unknown session is a 404 whatever the body
+    got = parse_samples(raw, most) if len(raw) < PARSE_OFF_LOOP_BYTES else \
         await asyncio.to_thread(parse_samples, raw, most)
-    job = store.submit(store.get(session_id, scope), U, Y, "http")
+    check_tags(s, got.plant, got.backend)
+    job = store.submit(s, got.U, got.Y, "http")
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
-    if batch:
+    if got.batch:
         return {"estimates": [estimate_dict(e) for e in estimates]}
     return estimate_dict(estimates[0])

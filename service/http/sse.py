@@ -163,14 +163,15 @@ class EventHub:
         readers = self._readers.get(s.id)
         if not readers:
             return
-        payload = estimate_payload(s.id, s.backend.name, est)
+        payload = estimate_payload(s.id, s.backend.name, est, s.backend.plant.name)
         plain = with_sample = None
         for r in readers:
             if r.with_sample:
                 if with_sample is None:
-                    row = s.window.last()  # the sample of this estimate: committed just before
-                    with_sample = sse(json.dumps({**payload, "u": row[:2].tolist(),
-                                                  "y": [float(row[2])]}), event_id=est.k)
+                    # the sample of this estimate: committed just before
+                    row = s.window.split(s.window.last())
+                    with_sample = sse(json.dumps({**payload, "u": row["u"].tolist(),
+                                                  "y": row["y"].tolist()}), event_id=est.k)
                 event = with_sample
             else:
                 if plain is None:

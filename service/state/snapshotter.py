@@ -132,13 +132,13 @@ class Snapshotter:
             if s.closed:
                 continue
             if s.queue.busy:  # in a round: copied right after it
-                held.setdefault(s.backend.name, []).append(s)
+                held.setdefault(s.backend.key, []).append(s)
             else:
                 records.append(s.record(now))
                 versions.append((s, s.version))
             if i % CHUNK == CHUNK - 1:
                 await asyncio.sleep(0)
-        for name, sessions in held.items():
+        for key, sessions in held.items():
             done = asyncio.get_running_loop().create_future()
 
             def copy(sessions=sessions, done=done):
@@ -151,13 +151,13 @@ class Snapshotter:
                         versions.append((s, s.version))
                 done.set_result(None)
 
-            self.sessions.batchers[name].after_round(copy)
+            self.sessions.batchers[key].after_round(copy)
             try:
                 await asyncio.wait_for(asyncio.shield(done), AFTER_ROUND_TIMEOUT_S)
             except TimeoutError:  # the batcher stopped: those stay due
                 done.cancel()
-                log.warning("%d %s sessions not copied: their round did not end", len(sessions),
-                            name)
+                log.warning("%d %s %s sessions not copied: their round did not end",
+                            len(sessions), *key)
         return records, versions
 
     async def close(self, clean: bool) -> None:

@@ -10,8 +10,18 @@
 const ID_PATTERN = /^[A-Za-z0-9_.\-]{1,64}$/; // the service's session ids (Zenoh key chunks)
 const PAGE_SIZE = 50;
 const SHOWN = 500; // samples plotted at most: the ring buffer (n_ctx), then the live ones
-const Z95 = 1.959964; // the 95 % interval is x_hat +/- Z95 * x_std
+const Z95 = 1.959964; // x_std is one standard deviation: the 95 % band is x_hat +/- Z95 * x_std
 const $ = (id) => document.getElementById(id);
+
+let plantsByName = null; // GET /plants, once: each class's names, units, Ts
+async function plants() {
+  if (plantsByName === null) {
+    const got = await getJSON("/plants");
+    plantsByName = Object.fromEntries(got.plants.map((p) => [p.name, p]));
+  }
+  return plantsByName;
+}
+const withUnit = (v) => (v.unit ? `${v.name} [${v.unit}]` : v.name);
 
 function setStatus(text, bad = false) {
   const el = $("status");
@@ -67,10 +77,22 @@ async function whoAmI() { // null when the page must ask for a key first
   return me;
 }
 
-function interval(est, i) {
+function interval(est, i) { // the estimate with its 95 % band's half-width
   if (!est) return "–";
   const half = Z95 * est.x_std[i];
   return `${est.x_hat[i].toFixed(2)} ± ${half.toFixed(2)}`;
+}
+
+function estimateCell(est, plant) { // one line per state: "X2 25.01 ± 0.31"
+  if (!est) return "–";
+  const cell = document.createElement("span");
+  cell.className = "estimate";
+  est.x_hat.forEach((_, i) => {
+    const line = document.createElement("span");
+    line.textContent = `${plant ? plant.states[i].name : `x${i + 1}`} ${interval(est, i)}`;
+    cell.appendChild(line);
+  });
+  return cell;
 }
 
 function outsideShare(row) {
@@ -91,12 +113,13 @@ function listView() {
     const q = encodeURIComponent(filter.value.trim());
     try {
       const page = await getJSON(`/dashboard/api/sessions?offset=${offset}&limit=${PAGE_SIZE}&q=${q}`);
+      const known = await plants();
       if (mine !== seq) return;
       if (page.matched > 0 && offset >= page.matched) { // the page emptied: go to the last one
         offset = Math.floor((page.matched - 1) / PAGE_SIZE) * PAGE_SIZE;
         return refresh();
       }
-      render(page);
+      render(page, known);
       setStatus(`live · ${new Date().toLocaleTimeString()}`);
     } catch (err) {
       if (err instanceof LoginNeeded) return clearInterval(timer);
@@ -104,7 +127,7 @@ function listView() {
     }
   }
 
-  function render(page) {
+  function render(page, known) {
     const body = document.querySelector("#sessions tbody");
     const rows = page.sessions.map((s) => {
       const tr = document.createElement("tr");
@@ -113,11 +136,11 @@ function listView() {
       const link = document.createElement("a");
       link.href = `/dashboard/sessions/${encodeURIComponent(s.session_id)}`;
       link.textContent = s.session_id;
-      const cells = [link, s.backend, String(s.k), s.samples_per_s.toFixed(1),
-                     interval(s.estimate, 0), interval(s.estimate, 1), outsideShare(s)];
+      const cells = [link, s.plant, s.backend, String(s.k), s.samples_per_s.toFixed(1),
+                     estimateCell(s.estimate, known[s.plant]), outsideShare(s)];
       cells.forEach((c, i) => {
         const td = document.createElement("td");
-        if (i >= 2) td.className = "num";
+        if (i >= 3) td.className = "num";
         if (i === 6) td.classList.add("support");
         if (typeof c === "string") td.textContent = c; else td.appendChild(c);
         tr.appendChild(td);
@@ -143,15 +166,18 @@ function listView() {
 }
 
 // --- one session ----------------------------------------------------------------------------
-// The last `capacity` samples and estimates, column by column, oldest first.
+// The last `capacity` samples and estimates, column by column, oldest first: k, u (nu
+// columns), y (ny), x (nx), the 95 % band's lo and hi (nx each), outside support.
 class Series {
-  constructor(capacity) {
+  constructor(capacity, nu, ny, nx) {
     this.capacity = capacity;
+    this.n = { u: nu, y: ny, x: nx, lo: nx, hi: nx };
     this.clear();
   }
 
   clear() {
-    for (const key of Series.KEYS) this[key] = [];
+    this.k = []; this.outside = [];
+    for (const [key, n] of Object.entries(this.n)) this[key] = Array.from({ length: n }, () => []);
   }
 
   load(h) {
@@ -164,47 +190,78 @@ class Series {
   push(e) {
     const n = this.k.length;
     if (n && e.k <= this.k[n - 1]) return false; // already there (from the ring buffer)
-    this._append(e.k, e.u, e.y[0], e.x_hat, e.x_std, e.in_support ?? null);
+    this._append(e.k, e.u, e.y, e.x_hat, e.x_std, e.in_support ?? null);
     this._trim();
     return true;
   }
 
   _append(k, u, y, x, s, inSupport) {
-    this.k.push(k); this.u1.push(u[0]); this.u2.push(u[1]); this.y.push(y);
-    this.x1.push(x[0]); this.x2.push(x[1]);
-    this.lo1.push(x[0] - Z95 * s[0]); this.hi1.push(x[0] + Z95 * s[0]);
-    this.lo2.push(x[1] - Z95 * s[1]); this.hi2.push(x[1] + Z95 * s[1]);
+    this.k.push(k);
+    u.forEach((v, i) => this.u[i].push(v));
+    y.forEach((v, i) => this.y[i].push(v));
+    x.forEach((v, i) => {
+      this.x[i].push(v); this.lo[i].push(v - Z95 * s[i]); this.hi[i].push(v + Z95 * s[i]);
+    });
     this.outside.push(inSupport === false);
   }
+
+  _columns() { return [this.k, this.outside, ...Object.keys(this.n).flatMap((key) => this[key])]; }
 
   _trim() { // in chunks, so a long stream costs O(1) per sample
     const extra = this.k.length - this.capacity;
     if (extra > this.capacity / 4 || (extra > 0 && this.k.length < 64)) {
-      for (const key of Series.KEYS) this[key].splice(0, extra);
+      for (const c of this._columns()) c.splice(0, extra);
     }
   }
 
   view() { // the newest `capacity` samples
     const start = Math.max(0, this.k.length - this.capacity);
-    const out = {};
-    for (const key of Series.KEYS) out[key] = this[key].slice(start);
+    const cut = (c) => c.slice(start);
+    const out = { k: cut(this.k), outside: cut(this.outside) };
+    for (const key of Object.keys(this.n)) out[key] = this[key].map(cut);
     return out;
   }
 }
-Series.KEYS = ["k", "u1", "u2", "y", "x1", "x2", "lo1", "hi1", "lo2", "hi2", "outside"];
+
+// The plots of a class: one per state (with an output of the same name and unit drawn on
+// it, as the evaporator's P2), one per other output, one per input. Canvas ids are
+// plot-<name in lower case> (plot-out-<name> for an output whose name a state has).
+function plotsOf(plant) {
+  const xlabel = `k [samples, Ts = ${plant.Ts} s]`;
+  const box = $("plots");
+  box.replaceChildren();
+  const make = (id, title, ylabel, tall) => {
+    const c = document.createElement("canvas");
+    c.id = id; c.className = tall ? "plot tall" : "plot";
+    box.appendChild(c);
+    return new Plot(c, { title, ylabel, xlabel });
+  };
+  const stateNames = plant.states.map((v) => v.name.toLowerCase());
+  const states = plant.states.map((v, i) => ({
+    i, plot: make(`plot-${stateNames[i]}`, `${v.name}: state x${i + 1}`, withUnit(v), true),
+    outputs: plant.outputs.map((o, j) => [o, j]).filter(([o]) => o.name === v.name && o.unit === v.unit)
+      .map(([, j]) => j),
+  }));
+  const onStates = new Set(states.flatMap((s) => s.outputs));
+  const outputs = plant.outputs.map((o, j) => [o, j]).filter(([, j]) => !onStates.has(j))
+    .map(([o, j]) => ({
+      j, plot: make(stateNames.includes(o.name.toLowerCase()) ? `plot-out-${o.name.toLowerCase()}`
+                                                               : `plot-${o.name.toLowerCase()}`,
+                    `output y${j + 1}: ${o.name} (measured)`, withUnit(o), false) }));
+  const inputs = plant.inputs.map((v, i) => ({
+    i, name: v.name, plot: make(`plot-${v.name.toLowerCase()}`, `input u${i + 1}: ${v.name}`, withUnit(v), false) }));
+  return { states, outputs, inputs };
+}
+
+const STATE_COLOR = "#1f5fbf", BAND_COLOR = "rgba(31,95,191,0.18)", MEASURED = "rgba(90,90,90,0.55)";
+const INPUT_COLORS = ["#2e7d32", "#6a1b9a", "#ad5f00", "#00695c"];
 
 function sessionView(id) {
   document.body.dataset.view = "session";
   $("session-view").hidden = false;
   $("title").textContent = id;
   const enc = encodeURIComponent(id);
-  const xlabel = "k [samples, Ts = 1 s]";
-  const plots = {
-    x2: new Plot($("plot-x2"), { title: "X2: product composition", ylabel: "X2 [%]", xlabel }),
-    p2: new Plot($("plot-p2"), { title: "P2: operating pressure", ylabel: "P2 [kPa]", xlabel }),
-    p100: new Plot($("plot-p100"), { title: "input u1: steam pressure", ylabel: "P100 [kPa]", xlabel }),
-    f200: new Plot($("plot-f200"), { title: "input u2: cooling-water flow", ylabel: "F200 [kg/min]", xlabel }),
-  };
+  let plots = null, plant = null;
   let series = null, info = null, source = null, last = null;
   let dirty = false, dropped = 0, ended = false;
 
@@ -226,7 +283,7 @@ function sessionView(id) {
     const est = last || info.estimate;
     const items = [["k", String(est ? est.k : info.k)],
                    ["samples/s", info.samples_per_s.toFixed(1)],
-                   ["X2 [%] (95 %)", interval(est, 0)], ["P2 [kPa] (95 %)", interval(est, 1)]];
+                   ...plant.states.map((v, i) => [`${withUnit(v)} (95 %)`, interval(est, i)])];
     if (info.n_outside_support != null) {
       items.push(["outside support", outsideShare({ k: est ? est.k : info.k,
                                                     n_outside_support: info.n_outside_support })]);
@@ -249,21 +306,21 @@ function sessionView(id) {
     const bounds = (i) => support ? [
       { type: "hline", value: support.u_low[i], color: "#b3261e", dash: [4, 3], label: "model support" },
       { type: "hline", value: support.u_high[i], color: "#b3261e", dash: [4, 3] }] : [];
-    plots.x2.draw(d.k, [
-      { type: "band", lo: d.lo1, hi: d.hi1, color: "rgba(31,95,191,0.18)", label: "95 % interval" },
-      { type: "line", y: d.x1, color: "#1f5fbf", label: "estimate" },
-    ]);
-    plots.p2.draw(d.k, [
-      { type: "band", lo: d.lo2, hi: d.hi2, color: "rgba(31,95,191,0.18)", label: "95 % interval" },
-      { type: "points", y: d.y, color: "rgba(90,90,90,0.55)", label: "measured y" },
-      { type: "line", y: d.x2, color: "#1f5fbf", label: "estimate" },
-    ]);
-    plots.p100.draw(d.k, [...bounds(0),
-      { type: "line", y: d.u1, color: "#2e7d32", step: true, label: "P100" },
-      { type: "points", y: d.u1, where: d.outside, color: "#b3261e", radius: 2.4 }]);
-    plots.f200.draw(d.k, [...bounds(1),
-      { type: "line", y: d.u2, color: "#6a1b9a", step: true, label: "F200" },
-      { type: "points", y: d.u2, where: d.outside, color: "#b3261e", radius: 2.4 }]);
+    for (const s of plots.states) {
+      s.plot.draw(d.k, [
+        { type: "band", lo: d.lo[s.i], hi: d.hi[s.i], color: BAND_COLOR, label: "95 % band" },
+        ...s.outputs.map((j) => ({ type: "points", y: d.y[j], color: MEASURED, label: "measured y" })),
+        { type: "line", y: d.x[s.i], color: STATE_COLOR, label: "estimate" },
+      ]);
+    }
+    for (const o of plots.outputs) {
+      o.plot.draw(d.k, [{ type: "points", y: d.y[o.j], color: MEASURED, label: "measured y" }]);
+    }
+    for (const u of plots.inputs) {
+      u.plot.draw(d.k, [...bounds(u.i),
+        { type: "line", y: d.u[u.i], color: INPUT_COLORS[u.i % INPUT_COLORS.length], step: true, label: u.name },
+        { type: "points", y: d.u[u.i], where: d.outside, color: "#b3261e", radius: 2.4 }]);
+    }
   }
 
   function schedule() {
@@ -278,8 +335,11 @@ function sessionView(id) {
       const v = await getJSON(`/dashboard/api/view?session_id=${enc}&history=1`);
       if (!v.found) return fail(`No session "${id}": it was deleted or evicted.`);
       info = v.session;
-      $("backend").textContent = info.backend;
-      series = new Series(Math.max(SHOWN, v.history.y.length));
+      plant = (await plants())[info.plant];
+      $("backend").textContent = `${info.plant} · ${info.backend}`;
+      plots = plotsOf(plant);
+      series = new Series(Math.max(SHOWN, v.history.y.length), plant.inputs.length,
+                          plant.outputs.length, plant.states.length);
       series.load(v.history);
       early.forEach((e) => { if (series.push(e)) last = e; });
       facts();

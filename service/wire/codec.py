@@ -12,13 +12,13 @@ created, read and listed.
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, NamedTuple
 
 import numpy as np
 from pydantic import Discriminator, Tag, TypeAdapter, ValidationError
 
 from filters.base import Estimate
-from service.core.errors import BatchTooLargeError, from_validation
+from service.core.errors import BatchTooLargeError, InvalidInputError, from_validation
 from service.wire.schemas import Sample, SampleBatch
 
 if TYPE_CHECKING:
@@ -36,10 +36,19 @@ SamplesBody = Annotated[
 _SAMPLES = TypeAdapter(SamplesBody)
 
 
-def parse_samples(raw: bytes, max_samples: int | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                      bool]:
-    """A samples body -> ``U`` (n, nu), ``Y`` (n, ny) and whether it was a batch; raises
-    :class:`MalformedJSONError` (not JSON) or :class:`InvalidInputError` (naming the field).
+class Samples(NamedTuple):
+    U: np.ndarray  # (n, nu)
+    Y: np.ndarray  # (n, ny)
+    batch: bool  # the body was {"samples": [...]}
+    plant: str | None  # the class it names, if any (Zenoh: of the session it creates)
+    backend: str | None  # the backend it names, if any
+
+
+def parse_samples(raw: bytes, max_samples: int | None = None) -> Samples:
+    """A samples body -> ``U`` (n, nu), ``Y`` (n, ny), whether it was a batch and the class
+    and backend it names; raises :class:`MalformedJSONError` (not JSON) or
+    :class:`InvalidInputError` (naming the field). Every sample of a batch has the same
+    lengths; whether they are the session's class's is the store's to check.
 
     With ``max_samples``, a batch of more is refused (:class:`BatchTooLargeError`) before any
     sample is built: a body of n samples holds n + 1 objects, and no key or value of a legal
@@ -53,7 +62,24 @@ def parse_samples(raw: bytes, max_samples: int | None = None) -> tuple[np.ndarra
         raise from_validation(exc.errors()) from None
     batch = isinstance(body, SampleBatch)
     samples = body.samples if batch else [body]
-    return np.array([s.u for s in samples]), np.array([s.y for s in samples]), batch
+    if batch:
+        _same_lengths(samples)
+        tagged = [i for i, s in enumerate(samples) if s.plant is not None or
+                  s.backend is not None]
+        if tagged:
+            raise InvalidInputError(f"samples[{tagged[0]}]: a batch names its plant and "
+                                    "backend once, beside 'samples', not per sample")
+    return Samples(np.array([s.u for s in samples]), np.array([s.y for s in samples]), batch,
+                   body.plant, body.backend)
+
+
+def _same_lengths(samples: list) -> None:
+    nu, ny = len(samples[0].u), len(samples[0].y)
+    for i, s in enumerate(samples):
+        for key, n, first in (("u", len(s.u), nu), ("y", len(s.y), ny)):
+            if n != first:
+                raise InvalidInputError(f"samples[{i}].{key}: {n} values, samples[0].{key} "
+                                        f"has {first}: a batch's samples are of one session")
 
 
 def estimate_dict(est: Estimate) -> dict:
@@ -64,21 +90,23 @@ def estimate_dict(est: Estimate) -> dict:
     return out
 
 
-def estimate_payload(session_id: str, backend: str, est: Estimate) -> dict:
+def estimate_payload(session_id: str, backend: str, est: Estimate, plant: str) -> dict:
     """The JSON of one estimate on Zenoh (``evap/<id>/x_hat``) and on ``/sessions/{id}/events``:
     one builder, so the two streams carry the same object."""
-    return {"session_id": session_id, **estimate_dict(est), "backend": backend}
+    return {"session_id": session_id, **estimate_dict(est), "backend": backend, "plant": plant}
 
 
-def x_hat_payload(sid: str, est: Estimate, backend: str, extra: dict | None = None) -> str:
+def x_hat_payload(sid: str, est: Estimate, backend: str, extra: dict | None,
+                  plant: str) -> str:
     """:func:`estimate_payload` as Zenoh text; a replica adds its id and epoch (SPEC 9)."""
-    body = estimate_payload(sid, backend, est)
+    body = estimate_payload(sid, backend, est, plant)
     return json.dumps(body if extra is None else {**body, **extra})
 
 
 def session_created(s: Session) -> dict:
-    """What ``POST /sessions`` answers: the session's id, backend, parameters and ``k``."""
-    out = {"session_id": s.id, "backend": s.backend.name,
+    """What ``POST /sessions`` answers: the session's id, class, backend, parameters and
+    ``k``."""
+    out = {"session_id": s.id, "plant": s.backend.plant.name, "backend": s.backend.name,
            "params": s.backend.params_dict(s.params), "k": s.k}
     if s.backend.n_ctx is not None:
         out["n_ctx"] = s.backend.n_ctx
@@ -106,8 +134,8 @@ def session_info(s: Session) -> dict:
 
 def session_summary(s: Session, now: float) -> dict:
     """One row of the dashboard's session list (``now``: ``time.monotonic()``)."""
-    out = {"session_id": s.id, "backend": s.backend.name, "k": s.k,
-           "samples_per_s": round(s.rate.rate(now), 3),
+    out = {"session_id": s.id, "plant": s.backend.plant.name, "backend": s.backend.name,
+           "k": s.k, "samples_per_s": round(s.rate.rate(now), 3),
            "estimate": None if s.last is None else estimate_dict(s.last)}
     if s.backend.input_support is not None:
         out["n_outside_support"] = s.n_outside_support

@@ -14,8 +14,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from service.settings import BackendName
 
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Vec2 = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
-Vec1 = Annotated[list[FiniteFloat], Field(min_length=1, max_length=1)]
+# A sample's vectors have its session's class's lengths: checked against the session
+# (service.core.sessions.check_lengths), bounded here.
+MAX_VECTOR = 64
+Vector = Annotated[list[FiniteFloat], Field(min_length=1, max_length=MAX_VECTOR)]
+PlantName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,63}$")]
 # Session ids become Zenoh key segments (evap/<id>/x_hat): no '/', '*', '$', '?', '#'.
 SessionId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]{1,64}$")]
 
@@ -25,28 +28,43 @@ class _Body(BaseModel):
 
 
 class SessionCreate(_Body):
+    plant: PlantName | None = Field(
+        None, description="the plant class (GET /plants); default: EVAP_DEFAULT_PLANT")
     backend: BackendName | None = Field(None, description="default: EVAP_DEFAULT_BACKEND")
     params: dict[str, FiniteFloat] | None = Field(
-        None, description="any subset of the 19 plant parameters (EKF backends); default nominal"
-    )
+        None, description="any subset of the class's parameters (EKF backends; the "
+        "evaporator's 19); default nominal")
     session_id: SessionId | None = Field(
         None, description="default: a new uuid4 hex; with access keys the id is "
         "'<tenant>.<session_id>' (the answer says it)")
 
 
-class Sample(_Body):
-    """One sample: input ``u = (P100 [kPa], F200 [kg/min])`` and measurement ``y = (P2 [kPa],)``."""
+_PLANT_TAG = ("Zenoh: the plant class of the session an unknown session's first sample "
+              "creates; if given for a session that exists, it must be the session's")
+_BACKEND_TAG = ("Zenoh: the backend of the session an unknown session's first sample "
+                "creates; if given for a session that exists, it must be the session's")
 
-    u: Vec2
-    y: Vec1
+
+class Sample(_Body):
+    """One sample of the session's class: inputs ``u`` and measured outputs ``y``, the
+    class's lengths and units (the evaporator: ``u = (P100 [kPa], F200 [kg/min])``, ``y =
+    (P2 [kPa],)``)."""
+
+    u: Vector
+    y: Vector
+    plant: PlantName | None = Field(None, description=_PLANT_TAG)
+    backend: BackendName | None = Field(None, description=_BACKEND_TAG)
 
 
 class SampleBatch(_Body):
     samples: Annotated[list[Sample], Field(min_length=1)]
+    plant: PlantName | None = Field(None, description=_PLANT_TAG)
+    backend: BackendName | None = Field(None, description=_BACKEND_TAG)
 
 
 class EstimateOut(BaseModel):
-    """``x_hat[k|k] = (X2 [%], P2 [kPa])`` and its standard deviation, same units."""
+    """``x_hat[k|k]``, the class's states (the evaporator: ``(X2 [%], P2 [kPa])``), and
+    ``x_std``: one standard deviation of each, same units."""
 
     k: int
     x_hat: list[float]
@@ -62,6 +80,7 @@ class EstimatesOut(BaseModel):
 
 class SessionOut(BaseModel):
     session_id: str
+    plant: str = Field(description="its plant class (GET /plants)")
     backend: str
     params: dict[str, float] | None = Field(None, description="plant parameters (EKF backends)")
     n_ctx: int | None = Field(None, description="context length (meta_filter)")
@@ -71,7 +90,8 @@ class SessionOut(BaseModel):
 class InputSupportOut(BaseModel):
     u_low: list[float]
     u_high: list[float]
-    source: str = Field(description="'model' (its meta.json) or 'default' (u_s +/- 20)")
+    source: str = Field(description="'model' (its meta.json) or 'default' (the class's input "
+                                    "band, u_s +/- u_amplitude)")
 
 
 class ModelOut(BaseModel):
@@ -111,6 +131,7 @@ class SessionSummary(BaseModel):
     """One row of the dashboard's session list."""
 
     session_id: str
+    plant: str
     backend: str
     k: int
     samples_per_s: float = Field(description="samples received per second over the last 10 s")
@@ -132,7 +153,7 @@ class History(BaseModel):
 
     k0: int
     u: list[list[float]]
-    y: list[float]
+    y: list[list[float]]
     x_hat: list[list[float]]
     x_std: list[list[float]]
     in_support: list[bool] | None = Field(None, description="meta_filter only")
@@ -149,3 +170,47 @@ class SessionView(BaseModel):
     detail: str | None = None
     session: SessionViewInfo | None = None
     history: History | None = None
+
+
+class Variable(BaseModel):
+    name: str
+    unit: str
+    low: float | None = Field(description="the physical range is low < v <= high (None: open)")
+    high: float | None
+
+
+class ParamOut(BaseModel):
+    nominal: float
+    spread: float = Field(description="each instance: nominal * (1 + spread * U[-1, 1])")
+
+
+class InputBand(BaseModel):
+    u_low: list[float]
+    u_high: list[float]
+
+
+class PlantOut(BaseModel):
+    """A plant class the service serves."""
+
+    name: str
+    description: str
+    fingerprint: str = Field(description="hash of its declaration: a model names the one it "
+                                         "was trained on")
+    Ts: float = Field(description="sampling time [s]")
+    states: list[Variable]
+    inputs: list[Variable]
+    outputs: list[Variable]
+    params: dict[str, ParamOut]
+    input_band: InputBand = Field(description="u_s +/- u_amplitude: the inputs its models are "
+                                              "trained on")
+    x_s: list[float]
+    u_s: list[float]
+    default: bool = Field(description="sessions created without a plant get this class")
+    backends: list[str] = Field(description="the backends serving it (meta_filter only where "
+                                            "its model is loaded)")
+    model: ModelOut | None = Field(None, description="its meta-filter model, if loaded")
+    model_error: str | None = Field(None, description="why it has none")
+
+
+class PlantList(BaseModel):
+    plants: list[PlantOut]

@@ -1,10 +1,11 @@
 """The Zenoh side of the service: samples in on ``evap/*/samples``, estimates out.
 
-- Subscribes to ``evap/*/samples``; a payload is JSON ``{"u": [u1, u2], "y": [y]}`` (or
-  ``{"samples": [...]}``), parsed as strictly as the REST bodies. A sample for an unknown
-  session creates it with the default backend.
+- Subscribes to ``evap/*/samples``; a payload is JSON ``{"u": [...], "y": [...]}`` (or
+  ``{"samples": [...]}``) of the session's class, parsed as strictly as the REST bodies. A
+  sample for an unknown session creates it, of the class and backend the message names
+  (``"plant"``, ``"backend"`` beside ``u`` and ``y``, or beside ``samples``) or the defaults.
 - Publishes every estimate of every session (whichever transport brought the sample) on
-  ``evap/<session_id>/x_hat`` as JSON ``{session_id, k, x_hat, x_std, backend}``.
+  ``evap/<session_id>/x_hat`` as JSON ``{session_id, k, x_hat, x_std, backend, plant}``.
 - A malformed or refused message, or one whose estimate is not finite, is a counted drop
   (``evap_zenoh_dropped_total{reason}``) and a JSON ``{session_id, error, detail}`` on
   ``evap/<session_id>/error``; it never changes the session.
@@ -49,6 +50,7 @@ from service.core.errors import (
     UnknownSessionError,
 )
 from service.core.placement import Placement
+from service.core.sessions import check_tags
 from service.settings import Settings
 from service.wire.codec import parse_samples
 from service.zenoh.config import service_config
@@ -261,11 +263,12 @@ class ZenohBridge:
         """Event loop: decode a samples payload of ``sid`` and queue it (a replica's replay of
         its ring calls this too); a bad one is a counted drop and an error message."""
         try:
-            U, Y, _ = parse_samples(payload, self.settings.max_batch_samples)
-            s = self._store.get_or_create(sid)
+            got = parse_samples(payload, self.settings.max_batch_samples)
+            s = self._store.get_or_create(sid, got.plant, got.backend, got.U, got.Y)
+            check_tags(s, got.plant, got.backend)
             # Nobody awaits a Zenoh job: a failure is reported as it happens.
             failed = functools.partial(self._failed, sid)
-            self._store.submit(s, U, Y, "zenoh",
+            self._store.submit(s, got.U, got.Y, "zenoh",
                                Reported(failed) if stamp is None else Stamped(failed, s, stamp))
         except EvapError as err:
             self._drop(sid, err)

@@ -122,8 +122,9 @@ class Publications:
 
     # --- any thread -----------------------------------------------------------------------
     def estimate(self, s: Session, est: Estimate, extra: dict | None = None) -> None:
-        self._enqueue(f"evap/{s.id}/x_hat", s, (s.id, est, s.backend.name, extra), "x_hat",
-                      est.k)
+        b = s.backend
+        self._enqueue(f"evap/{s.id}/x_hat", s, (s.id, est, b.name, extra, b.plant.name),
+                      "x_hat", est.k)
 
     def error(self, sid: str, owner: Session | None, kind: str, detail: str,
               **extra) -> None:

@@ -136,8 +136,9 @@ async def session_view(store: StoreDep, who: ReaderDep, session_id: Annotated[Se
 
 def _history(s: Session) -> dict:
     a = s.window.array()
-    out = {"k0": s.k - len(a) + 1, "u": a[:, 0:2].tolist(), "y": a[:, 2].tolist(),
-           "x_hat": a[:, 3:5].tolist(), "x_std": a[:, 5:7].tolist()}
+    cols = s.window.split(a)
+    out = {"k0": s.k - len(a) + 1, **{key: cols[key].tolist()
+                                      for key in ("u", "y", "x_hat", "x_std")}}
     if s.backend.input_support is not None:
-        out["in_support"] = (a[:, 7] == 1).tolist()
+        out["in_support"] = (cols["in_support"] == 1).tolist()
     return out

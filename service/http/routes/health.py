@@ -57,7 +57,8 @@ class Readiness(BaseModel):
     ready: bool
     model: ModelStatus
     zenoh: ZenohStatus
-    backends: list[str]
+    backends: list[str] = Field(description="the backends serving the default plant class")
+    plants: dict[str, list[str]] = Field(description="each plant class served: its backends")
     sessions: int | None = Field(description="open sessions (null when keys are configured)")
     state: StateStatus
     cluster: dict | None = Field(
@@ -77,11 +78,13 @@ async def healthz() -> dict:
             responses={503: {**_READINESS, "description": "not ready: the body says why"}})
 async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
                  store: StoreDep) -> JSONResponse:
-    """200 when the model is loaded and Zenoh is up (if enabled), else 503; says why."""
+    """200 when the default plant class's model is loaded and Zenoh is up (if enabled), else
+    503; says why."""
     bridge = request.app.state.bridge
     zenoh = {"enabled": settings.zenoh, "up": bridge is not None and bridge.up,
              "error": None if bridge is None else bridge.error}
-    model = {"loaded": backends.model_loaded, "path": str(settings.model),
+    default = backends.plants.default
+    model = {"loaded": backends.model_loaded, "path": str(backends.plants.models[default]),
              "error": backends.model_error, "kv_cache": settings.kv_cache,
              "swapping": backends.swapping}
     if backends.model is not None:
@@ -94,7 +97,8 @@ async def readyz(request: Request, backends: BackendsDep, settings: SettingsDep,
         and state["remaining"] == 0 and not state["draining"] \
         and (cluster is None or cluster["ready"])
     body = {"ready": ready, "model": model, "zenoh": zenoh,
-            "backends": [b.name for b in backends.all()],
+            "backends": backends.names(default),
+            "plants": {p: backends.names(p) for p in backends.plants.names()},
             "sessions": len(store) if request.app.state.access.keys is None else None,
             "state": state}
     if cluster is not None:

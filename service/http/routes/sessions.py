@@ -23,9 +23,12 @@ from service.core.errors import (
     SessionExistsError,
     ShuttingDownError,
     TooManySessionsError,
+    UnknownBackendError,
+    UnknownPlantError,
     UnknownSessionError,
     from_validation,
 )
+from service.core.plants import ServedPlants
 from service.http.errors import error_responses
 from service.http.routes.deps import READ_ERRORS, WRITE_ERRORS, ReaderDep, StoreDep, WriterDep
 from service.http.samples import apply_samples
@@ -44,6 +47,7 @@ from service.wire.schemas import (
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 _CREATE_ERRORS = error_responses(*WRITE_ERRORS, MalformedJSONError, InvalidInputError,
+                                 UnknownPlantError, UnknownBackendError,
                                  InvalidParamsError, SessionExistsError, TooManySessionsError,
                                  ModelNotLoadedError, ShuttingDownError, InternalError)
 _SESSION_ERRORS = error_responses(*READ_ERRORS, UnknownSessionError, InvalidInputError)
@@ -66,18 +70,19 @@ def _ref(name: str) -> dict:
              openapi_extra={"requestBody": {"required": False, "content": {
                  "application/json": {"schema": _ref("SessionCreate")}}}})
 async def create_session(request: Request, store: StoreDep, who: WriterDep) -> JSONResponse:
-    """Open a session on a backend (``meta_filter``, ``ekf``, ``ekf_augmented``). With keys,
+    """Open a session of a plant class (``GET /plants``; default ``EVAP_DEFAULT_PLANT``) on
+    a backend (``meta_filter``, ``ekf``, ``ekf_augmented``). With keys,
     its id is ``<tenant>.<session_id>`` (the caller's tenant; ``<tenant>.<uuid4 hex>``
     without ``session_id``), as the answer says."""
     raw = await request.body()
     try:
-        body = _CREATE.validate_json(raw) if raw.strip() else None
+        body = _CREATE.validate_json(raw) if raw else None
     except ValidationError as exc:
         raise from_validation(exc.errors()) from None
     body = body or SessionCreate()
     store.intake.check()
     s = await store.opened(store.create(body.backend, body.params, body.session_id,
-                                        tenant=who.tenant))
+                                        tenant=who.tenant, plant=body.plant))
     return JSONResponse(session_created(s), status_code=201)
 
 
@@ -102,15 +107,29 @@ async def delete_session(session_id: str, store: StoreDep, who: WriterDep) -> Re
     return Response(status_code=204)
 
 
-def body_schemas() -> dict[str, dict]:
+def body_schemas(served: ServedPlants | None = None) -> dict[str, dict]:
     """The request bodies' JSON schemas, for the document's components: the routes read the
     raw body, so FastAPI does not put them there itself, and an inline body would make a
-    generated client name its class after the operation (``PostSamplesSampleBatch``)."""
+    generated client name its class after the operation (``PostSamplesSampleBatch``).
+
+    With ``served``, the schemas are this service's: ``plant`` one of its classes, a sample's
+    ``u`` and ``y`` as long as theirs can be (each session checks its own class's)."""
     ref = "#/components/schemas/{model}"
     batch = SampleBatch.model_json_schema(ref_template=ref)
     batch.pop("$defs", None)
-    return {"SessionCreate": SessionCreate.model_json_schema(ref_template=ref),
-            "Sample": Sample.model_json_schema(ref_template=ref), "SampleBatch": batch}
+    out = {"SessionCreate": SessionCreate.model_json_schema(ref_template=ref),
+           "Sample": Sample.model_json_schema(ref_template=ref), "SampleBatch": batch}
+    if served is not None:
+        names = served.names()
+        for schema in out.values():
+            plant = schema["properties"].get("plant")
+            if plant is not None:
+                plant["anyOf"][0] = {"type": "string", "enum": names}
+        classes = served.classes.values()
+        for key, n in (("u", [pc.nu for pc in classes]), ("y", [pc.ny for pc in classes])):
+            vector = out["Sample"]["properties"][key]
+            vector["minItems"], vector["maxItems"] = min(n), max(n)
+    return out
 
 
 @router.post("/{session_id}/samples", response_model=EstimateOut | EstimatesOut,
