@@ -165,3 +165,22 @@ def test_ekf_pf_bad_input_raises_and_leaves_filter_unchanged():
     with pytest.raises(ValueError, match="y must be finite"):
         pf.step([191.7, 215.9], [np.nan])
     _assert_unchanged(pf, before)
+
+
+def test_the_bootstrap_filter_of_another_class_updates_by_its_outputs():
+    """The quadruple tank at k = 0: the prior x_s (1 + 0.2 U) weighted by N(y; kc (h1, h2),
+    0.0025 I). The lower levels' posterior is N(y / kc, (0.05 / kc)^2) = std 0.1 cm (the
+    prior is 14 times wider, flat there); the unmeasured upper levels keep their prior mean
+    x_s and std 0.2 x_s / sqrt(3), up to the Monte Carlo error of an ESS of some hundreds."""
+    from training.simulate import class_prior
+
+    prior = class_prior("quadruple_tank")
+    pc = prior.cls
+    y = np.array([0.5 * 12.9, 0.5 * 12.1])  # kc = 0.5; levels inside the prior's box
+    N = 40000
+    est = ClassParticleFilter(N, seed=5, prior=prior).step(np.array(pc.u_s), y)
+    np.testing.assert_allclose(est.x_hat[:2], y / 0.5, atol=0.03)
+    np.testing.assert_allclose(est.x_std[:2], 0.1, atol=0.02)
+    prior_std = 0.2 * np.array(pc.x_s[2:]) / np.sqrt(3.0)
+    assert np.all(np.abs(est.x_hat[2:] - np.array(pc.x_s[2:])) < 4 * prior_std / np.sqrt(100))
+    np.testing.assert_allclose(est.x_std[2:], prior_std, rtol=0.15)

@@ -169,6 +169,26 @@ def test_a_zenoh_sample_naming_its_class_creates_a_session_of_it(server):
     assert (info["plant"], info["backend"], info["k"]) == ("quadruple_tank", "ekf", n - 1)
 
 
+def test_a_qt_meta_filter_session_over_zenoh_answers_what_training_evaluate_answers(server):
+    from training.evaluate import Options, _meta_filter, run_backend
+
+    d = qt_instance(505)
+    with zenoh_peer(server) as (session, inbox):
+        pub = sample_publisher(session, "evap/tank-9/samples")
+        for k in range(T):
+            msg = {"u": d["u"][k].tolist(), "y": d["y"][k].tolist()}
+            if k == 0:
+                msg.update(plant="quadruple_tank", backend="meta_filter")
+            pub.put(json.dumps(msg))
+        got = messages_on(inbox, "evap/tank-9/x_hat", T)
+    assert [m["k"] for m in got] == list(range(T))
+    data = {k: d[k][None] for k in ("u", "y", "x", "params")}
+    run = run_backend("meta_filter", lambda p: _meta_filter(p, Options(QT_MODEL, plant=QT)),
+                      data, progress=False)
+    np.testing.assert_allclose([m["x_hat"] for m in got], run.x_hat[0], atol=1e-4, rtol=0)
+    np.testing.assert_allclose([m["x_std"] for m in got], run.x_std[0], atol=1e-4, rtol=0)
+
+
 def test_a_qt_session_survives_a_restart_with_its_class(tmp_path):
     """The snapshot carries the class: after a restart the session is a quadruple-tank one
     and goes on exactly where an uninterrupted EKF would be."""

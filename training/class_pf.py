@@ -1,11 +1,13 @@
 """Bootstrap particle filter over the class prior: an offline reference estimator.
 
-Each particle is a whole instance hypothesis: the 19 parameters and the state, drawn
-from SPEC 1's prior (``nominal (1 + 0.2 U)``, ``x_s (1 + 0.2 U)``). The filter knows the
-class and nothing about the instance, like the meta-filter, so its error is a reference
-for what a model-free estimator can reach (slow: tens of thousands of particles).
+Each particle is a whole instance hypothesis: the parameters and the state, drawn from the
+class's prior (the evaporator's: ``nominal (1 + 0.2 U)``, ``x_s (1 + 0.2 U)``). The filter
+knows the class and nothing about the instance, like the meta-filter, so its error is a
+reference for what a model-free estimator can reach (slow: tens of thousands of particles).
+``ClassParticleFilter`` runs any class (its prior's ``plant``); ``ClassEKFParticleFilter``
+is the evaporator's.
 
-At each sample k (the EKFs' order): weight the particles by ``N(y[k]; P2, R)`` (zero
+At each sample k (the EKFs' order): weight the particles by ``N(y[k]; h(x), R)`` (zero
 weight outside the physical range, which the class never visits), output the weighted
 mean and std of the state, resample systematically when ESS < N/2 with a small
 multiplicative jitter on the parameters (clipped to the prior's box, so the parameter
@@ -22,6 +24,7 @@ import numpy as np
 from filters.base import Estimate
 from filters.ekf import as_vector
 from plants import evaporator as plant
+from plants import mathns
 from training.simulate import DEFAULT_PRIOR, ClassPrior
 
 NOMINAL = np.array(plant.NOMINAL)
@@ -33,9 +36,10 @@ class ClassParticleFilter:
     n_particles: N; seed: the filter's own RNG (``reset`` replays it, so a stream gives the
     same estimates every time); jitter: std of the multiplicative parameter jitter applied
     at each resampling, relative (0.001 = 0.1%; uniform, clipped to the box); prior: the
-    class (SPEC 1 defaults).
-    Particles: ``self.p`` (19, N), ``self.x`` (2, N) (one contiguous row per component, so
-    each batched operation runs on contiguous memory), log-weights ``self.logw`` (N,).
+    class's prior (default the evaporator's).
+    Particles: ``self.p`` (n_params, N), ``self.x`` (nx, N) (one contiguous row per
+    component, so each batched operation runs on contiguous memory), log-weights
+    ``self.logw`` (N,).
     """
 
     name = "class_pf"
@@ -47,37 +51,52 @@ class ClassParticleFilter:
         if not (np.isfinite(jitter) and jitter >= 0):
             raise ValueError(f"jitter must be finite and >= 0, got {jitter}")
         self.n_particles, self.seed, self.jitter, self.prior = int(n_particles), seed, jitter, prior
-        self._lo = (NOMINAL * (1 - prior.param_spread))[:, None]  # the prior's box
-        self._hi = (NOMINAL * (1 + prior.param_spread))[:, None]
+        self.pc = pc = prior.cls
+        self._nominal = np.array(pc.nominal)
+        self._spread = np.broadcast_to(np.asarray(prior.param_spread, dtype=float),
+                                       (len(pc.nominal),))
+        self._lo = (self._nominal * (1 - self._spread))[:, None]  # the prior's box
+        self._hi = (self._nominal * (1 + self._spread))[:, None]
         self._q_std = np.sqrt(np.array(prior.q_diag))[:, None]
+        self._r_var = np.broadcast_to(np.asarray(prior.r_var, dtype=float), (pc.ny,))
         self.reset()
 
     def reset(self) -> None:
         """Redraw the particles from the prior with the filter's seed; next step is k = 0."""
-        N, pr = self.n_particles, self.prior
+        N, pr, pc = self.n_particles, self.prior, self.pc
         self.rng = np.random.default_rng(self.seed)
-        p = NOMINAL * (1 + pr.param_spread * self.rng.uniform(-1, 1, (N, plant.N_PARAMS)))
-        x = np.array(plant.X_S) * (1 + pr.x0_spread * self.rng.uniform(-1, 1, (N, 2)))
+        p = self._nominal * (1 + self._spread * self.rng.uniform(-1, 1, (N, len(pc.nominal))))
+        x0_spread = np.broadcast_to(np.asarray(pr.x0_spread, dtype=float), (pc.nx,))
+        x = np.array(pc.x_s) * (1 + x0_spread * self.rng.uniform(-1, 1, (N, pc.nx)))
         self.p, self.x = np.ascontiguousarray(p.T), np.ascontiguousarray(x.T)
         self.logw = np.zeros(N)
         self.k = 0
         self.n_resampled = 0
 
     def step(self, u, y) -> Estimate:
-        """Feed ``u[k]`` (2,), ``y[k]`` (1,); return the posterior mean and std of x[k].
+        """Feed ``u[k]`` (nu,), ``y[k]`` (ny,); return the posterior mean and std of x[k].
 
         Raises ``ValueError`` for malformed input, ``FloatingPointError`` when no particle
         explains ``y[k]`` (all weights zero); the filter is then left as before the call.
         """
-        u = as_vector(u, plant.NU, "u")
-        y = as_vector(y, plant.NY, "y")
+        pc = self.pc
+        u = as_vector(u, pc.nu, "u")
+        y = as_vector(y, pc.ny, "y")
         rng_state = self.rng.bit_generator.state
         x, p = self.x, self.p
-        # Update: log N(y; P2, R), -inf outside the physical range (and for NaN states).
-        X2, P2 = x
-        ok = (X2 > 0) & (X2 <= 100) & (P2 > 0)
+        # Update: log N(y; h(x), R), -inf outside the physical range (and for NaN states).
+        ok = np.ones(self.n_particles, dtype=bool)
+        for v, xi in zip(pc.states, x, strict=True):
+            if v.low is not None:
+                ok &= xi > v.low
+            if v.high is not None:
+                ok &= xi <= v.high
         with np.errstate(invalid="ignore"):
-            logw = self.logw - 0.5 * (y[0] - P2) ** 2 / self.prior.r_var
+            h = pc.output(x, u, p, mathns.NUMPY)
+            logw = self.logw
+            for yj, hj, r in zip(y, h, self._r_var, strict=True):
+                logw = logw - 0.5 * (yj - hj) ** 2 / r
+        ok &= ~np.isnan(logw)
         logw = np.where(ok, logw, -np.inf)
         w = self._normalised(logw, y)
         x_hat = x @ w
@@ -87,7 +106,7 @@ class ClassParticleFilter:
             x = x[:, idx]
         # Predict: x[k+1] = RK4(x[k], u[k]; p) + w[k], batched over particles.
         with np.errstate(all="ignore"):  # diverging particles get zero weight next step
-            x_next = np.stack(plant.rk4_step(x, u, p, self.prior.Ts))
+            x_next = np.stack(pc.rk4(x, u, p, mathns.NUMPY, Ts=self.prior.Ts))
         x_next += self._q_std * self.rng.standard_normal(x_next.shape)
         if not (np.isfinite(x_hat).all() and np.isfinite(x_std).all()):
             self.rng.bit_generator.state = rng_state
@@ -101,7 +120,7 @@ class ClassParticleFilter:
 
     @property
     def param_mean(self) -> np.ndarray:
-        """(19,) weighted mean of the parameter particles."""
+        """(n_params,) weighted mean of the parameter particles."""
         w = np.exp(self.logw - self.logw.max())
         return self.p @ (w / w.sum())
 

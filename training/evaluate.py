@@ -138,11 +138,12 @@ def _ekf_nominal(params: np.ndarray, opt: Options) -> StreamingFilter:
 
 
 def _class_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
-    _evaporator_only("class_pf", opt)
     _needs_nominal_Ts("class_pf", opt)
     from training.class_pf import ClassParticleFilter
+    from training.simulate import class_prior
 
-    return ClassParticleFilter(n_particles=opt.pf_particles, seed=opt.seed)
+    return ClassParticleFilter(n_particles=opt.pf_particles, seed=opt.seed,
+                               prior=class_prior(opt.plant))
 
 
 def _class_ekf_pf(params: np.ndarray, opt: Options) -> StreamingFilter:
