@@ -15,6 +15,11 @@ A run that outlives one sitting writes its checkpoint into the repository and go
         --stop-minutes 90          # first sitting: stops, checkpoints, exports
     python -m training.train --out checkpoints/mix1 --resume --stop-minutes 90   # later ones
 
+On several processes or GPUs, the same command under ``torchrun`` (``--batch-size`` is then
+the global batch; :mod:`training.distributed`)::
+
+    torchrun --standalone --nproc-per-node 2 -m training.train --preset cpu --out runs/ddp
+
 Batches are simulated on the fly (no fixed training set), with inputs drawn from the
 documented mixture of every kind a plant in operation sees (``training.simulate.MIXTURE``,
 recorded in the model's meta.json): a pool of trajectories twice as
@@ -55,6 +60,7 @@ from tqdm import tqdm
 
 from plants import registry
 from plants.declaration import PlantClass
+from training import distributed
 from training.export import export, load_checkpoint, set_normalisation, training_summary
 from training.model import PRESETS, MetaFilter, ModelConfig
 from training.simulate import INPUT_KINDS, ClassPrior, class_prior, resolved, sample_instances
@@ -308,6 +314,19 @@ def learning_rate(cfg: TrainConfig, it: int, time_frac: float = 0.0,
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
 
 
+class StepLosses(torch.nn.Module):
+    """:func:`losses` of ``model`` as a module's forward: what DistributedDataParallel wraps
+    (it averages the gradients of what its forward computed)."""
+
+    def __init__(self, model: MetaFilter, weights: torch.Tensor, aux_weight: float):
+        super().__init__()
+        self.model, self.aux_weight = model, aux_weight
+        self.register_buffer("weights", weights, persistent=False)
+
+    def forward(self, w, x, gap_at, params):
+        return losses(self.model, w, x, self.weights, gap_at, params, self.aux_weight)
+
+
 @torch.no_grad()
 def evaluate_val(model: MetaFilter, val: tuple, device, weights: torch.Tensor,
                  aux_weight: float = 0.0) -> dict:
@@ -392,6 +411,9 @@ def train(cfg: TrainConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if cfg.device == "auto" else cfg.device))
+    world = distributed.join(device)  # one process unless started by torchrun
+    device = distributed.device_of(world, device)
+    mine = distributed.rows(world, cfg.batch_size)
     out = Path(os.path.expanduser(cfg.out))
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "ckpt.pt"
@@ -424,8 +446,12 @@ def train(cfg: TrainConfig) -> dict:
     stream = WindowStream(cfg, mcfg.n_ctx, mcfg.anchor, gen)
     val = validation_set(cfg, mcfg.n_ctx, mcfg.anchor)
     weights = state_weights(model, cfg).to(device)
+    step_losses = StepLosses(model, weights, cfg.aux_weight)
+    if world.distributed:  # gradients averaged over the processes in backward
+        step_losses = torch.nn.parallel.DistributedDataParallel(
+            step_losses, device_ids=[device.index] if device.type == "cuda" else None)
     autocast = device.type == "cuda"
-    t0 = time.time()
+    t0 = distributed.agreed_time(world, time.time())
     deadline = t0 + cfg.max_minutes * 60 if cfg.max_minutes > 0 else math.inf
     stop_time = t0 + cfg.stop_minutes * 60 if cfg.stop_minutes > 0 else math.inf
     decay_s = cfg.decay_minutes * 60 if cfg.schedule == "wsd" else 0.0
@@ -433,28 +459,31 @@ def train(cfg: TrainConfig) -> dict:
     decay_t0: float | None = None  # when the decay branch started
     decay_it = None
     bar = tqdm(range(start_it, cfg.iters), initial=start_it, total=cfg.iters,
-               disable=not cfg.progress, dynamic_ncols=True)
+               disable=not (cfg.progress and world.main), dynamic_ncols=True)
+    say = tqdm.write if world.main else (lambda _: None)
     it = start_it
     model.train()
     for it in bar:
-        now = time.time()
+        now = distributed.agreed_time(world, time.time())
         if decay_t0 is None and now >= decay_at:
             # The constant-rate state is the run's checkpoint: a continuation resumes from
             # here; the decayed branch that follows is only exported.
-            save_checkpoint(ckpt_path, model, opt, cfg, it, gen, history,
-                            elapsed0 + now - t0, ema)
+            if world.main:
+                save_checkpoint(ckpt_path, model, opt, cfg, it, gen, history,
+                                elapsed0 + now - t0, ema)
             stream.pool = None
             decay_t0, decay_it = now, it
-            tqdm.write(json.dumps({"iter": it, "decay": f"to {cfg.min_lr} over "
+            say(json.dumps({"iter": it, "decay": f"to {cfg.min_lr} over "
                                    f"{cfg.decay_minutes} min; checkpoint kept at {it}"}))
         time_frac = (now - t0) / (deadline - t0) if deadline < math.inf else 0.0
         decay_frac = None if decay_t0 is None else (now - decay_t0) / decay_s
         lr = learning_rate(cfg, it, time_frac, decay_frac)
         for group in opt.param_groups:
             group["lr"] = lr
-        w, x, gap_at, params = (a.to(device) for a in stream.next(cfg.batch_size))
+        # every process draws the whole batch (the same stream) and trains on its rows
+        w, x, gap_at, params = (a[mine].to(device) for a in stream.next(cfg.batch_size))
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-            loss, mse, _, _, _ = losses(model, w, x, weights, gap_at, params, cfg.aux_weight)
+            loss, mse, _, _, _ = step_losses(w, x, gap_at, params)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -462,18 +491,19 @@ def train(cfg: TrainConfig) -> dict:
         if ema is not None:  # the average warms up with the run (short runs stay usable)
             update_ema(ema, model, min(cfg.ema, (it + 1) / (it + 10)))
         bar.set_postfix(loss=f"{loss.item():.4f}", mse=f"{mse.item():.4f}", lr=f"{lr:.1e}")
-        now = time.time()
+        now = distributed.agreed_time(world, time.time())
         last = (it + 1 == cfg.iters or it + 1 == cfg.stop_at or now > deadline
                 or now > stop_time)
         # the exported weights: the decayed branch itself, else the weight average
         final = model if decay_t0 is not None else (ema or model)
-        if (it + 1) % cfg.val_every == 0 or last:
+        if world.main and ((it + 1) % cfg.val_every == 0 or last):
             scores = evaluate_val(final, val, device, weights, cfg.aux_weight)
             history.append({"iter": it + 1, "time_s": elapsed0 + now - t0, **scores})
-            tqdm.write(json.dumps(history[-1]))
+            say(json.dumps(history[-1]))
         if decay_t0 is None and ((it + 1) % cfg.ckpt_every == 0 or last):
-            save_checkpoint(ckpt_path, model, opt, cfg, it + 1, gen, history,
-                            elapsed0 + time.time() - t0, ema)
+            if world.main:
+                save_checkpoint(ckpt_path, model, opt, cfg, it + 1, gen, history,
+                                elapsed0 + time.time() - t0, ema)
             stream.pool = None  # renew after a checkpoint, so that a resumed run is identical
         if last:
             break
@@ -484,9 +514,11 @@ def train(cfg: TrainConfig) -> dict:
     if decay_it is not None:
         summary["weights"] = f"decayed branch from the checkpoint at iteration {decay_it}"
     path = Path(cfg.export) if cfg.export else out / "meta_filter.pt"
-    export(final, mcfg, path, summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    tqdm.write(f"exported {path}")
+    if world.main:
+        export(final, mcfg, path, summary)
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        say(f"exported {path}")
+    distributed.leave(world)
     return summary
 
 
