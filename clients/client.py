@@ -183,11 +183,15 @@ class EvapClient:
                                   ("session_id", session_id)) if v is not None}
         return self._call("POST", "/sessions", body)
 
-    def post(self, session_id: str, u: Sequence[float], y: Sequence[float]) -> dict:
-        """One sample ``u`` (nu,), ``y`` (ny,) of the session's class -> ``{"k", "x_hat",
-        "x_std"}`` (``x_std``: one standard deviation)."""
-        return self._call("POST", f"/sessions/{session_id}/samples",
-                          {"u": _finite_list(u, "u"), "y": _finite_list(y, "y")})
+    def post(self, session_id: str, u: Sequence[float], y: Sequence[float],
+             t: float | None = None) -> dict:
+        """One sample ``u`` (nu,), ``y`` (ny,) of the session's class, with its source time
+        ``t`` [s] if given -> ``{"k", "x_hat", "x_std"}`` (``x_std``: one standard
+        deviation; ``gap_periods`` after a gap in ``t``)."""
+        body = {"u": _finite_list(u, "u"), "y": _finite_list(y, "y")}
+        if t is not None:
+            body["t"] = _finite_list([t], "t")[0]
+        return self._call("POST", f"/sessions/{session_id}/samples", body)
 
     def post_many(self, session_id: str, U: Iterable, Y: Iterable) -> list[dict]:
         """Samples ``U`` (n, nu), ``Y`` (n, ny) in one request -> n estimates, in order."""

@@ -10,16 +10,19 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Estimate:
-    """``x_hat[k|k]`` (2,) and its per-state standard deviation ``x_std`` (2,), raw units.
+    """``x_hat[k|k]`` (nx,) and its per-state standard deviation ``x_std`` (nx,), raw units.
 
     ``in_support``: whether the sample's input lay in the range the model was trained on
     (set by the meta-filter backend; ``None`` for filters that carry the plant model).
+    ``gap_periods``: set by the service on the estimate of a sample whose source time came
+    more than 1.5 periods after the previous one's: the periods missed in between.
     """
 
     k: int
     x_hat: np.ndarray
     x_std: np.ndarray
     in_support: bool | None = None
+    gap_periods: int | None = None
 
 
 class StreamingFilter(Protocol):

@@ -22,6 +22,7 @@ imports it and not the other way. It imports no web or Zenoh layer.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import logging
 import time
@@ -174,6 +175,7 @@ class Job:
     arrived: float = field(default_factory=time.monotonic)
     taken: int = 0  # samples handed to a round so far
     estimates: list[Estimate] = field(default_factory=list)
+    gaps: np.ndarray | None = None  # (n,) periods missed before each sample (source times)
 
     @property
     def n(self) -> int:
@@ -344,6 +346,8 @@ class MicroBatcher:
                     job.fail(session.closed_error())
                     continue
                 if isinstance(r, Estimate):
+                    if job.gaps is not None and job.gaps[n]:
+                        r = dataclasses.replace(r, gap_periods=int(job.gaps[n]))
                     # The filter has stepped: commit, even if nobody waits for the answer
                     # (an HTTP client that went away), so the session stays consistent.
                     session.commit(r, job.U[n], job.Y[n])

@@ -30,6 +30,8 @@ class Metrics:
         self.batch_size = Histogram("evap_batch_size", "sessions stepped in one call",
                                     ["backend"], buckets=BATCH_BUCKETS, registry=r)
         self.sessions = Gauge("evap_active_sessions", "open sessions", ["backend"], registry=r)
+        self.gaps = Counter("evap_sample_gaps", "gaps in the samples' source times t (more "
+                            "than 1.5 periods)", ["transport"], registry=r)
         self.evicted = Counter("evap_sessions_evicted", "sessions evicted when idle", registry=r)
         self.zenoh_received = Counter("evap_zenoh_received", "Zenoh sample messages received",
                                       registry=r)

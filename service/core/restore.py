@@ -55,9 +55,13 @@ def session_of(rec: SessionRecord, b: Backend, clean: bool) -> Session:
                 Ring.of(b.n_ctx or DEFAULT_WINDOW, b.plant).from_rows(rec.ring),
                 created_at=rec.created_at, last_seen_at=rec.last_seen_at, k=rec.k,
                 n_outside_support=rec.n_outside_support)
-    stamp = rec.extra.get("stamp") if isinstance(rec.extra, dict) else None
+    extra = rec.extra if isinstance(rec.extra, dict) else {}
+    stamp = extra.get("stamp")
     if isinstance(stamp, list) and len(stamp) == 2:
         s.stamp = (int(stamp[0]), str(stamp[1]))
+    if isinstance(extra.get("t_last"), int | float):  # gaps are counted across a restart too
+        s.t_last = float(extra["t_last"])
+        s.gaps, s.periods_missed = int(extra.get("gaps", 0)), int(extra.get("periods_missed", 0))
     if rec.last is not None:
         s.last = Estimate(int(rec.last["k"]), rec.last["x_hat"], rec.last["x_std"],
                           rec.last["in_support"])

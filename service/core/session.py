@@ -21,7 +21,7 @@ import numpy as np
 from filters.base import Estimate
 from service.core.backends import Backend
 from service.core.batching import SampleQueue
-from service.core.errors import EvapError, UnknownSessionError
+from service.core.errors import EvapError, InvalidInputError, UnknownSessionError
 from service.core.record import SessionRecord
 
 DEFAULT_WINDOW = 500  # ring-buffer length for backends without a context length
@@ -151,6 +151,10 @@ class Session:
     # The router's stamp (ntp64, router id) of the last Zenoh sample applied, when replicated:
     # a replica taking the session over applies only the samples stamped after it.
     stamp: tuple[int, str] | None = None
+    # Source times (samples sent with "t"): the last one queued, and the gaps seen so far.
+    t_last: float | None = None
+    gaps: int = 0  # jumps of more than 1.5 periods between consecutive samples' t
+    periods_missed: int = 0  # sample periods those gaps left out
     handed_over: bool = False  # removed because another replica owns it now (record kept)
     released: bool = False  # its next snapshot hands it over (the record says so)
 
@@ -185,4 +189,30 @@ class Session:
             # the owner, as service.core.tenancy reads it off the id (its first chunk)
             tenant=self.id.partition(".")[0] if "." in self.id else None,
             extra={**({} if self.stamp is None else {"stamp": list(self.stamp)}),
-                   **({"released": True} if self.released else {})})
+                   **({"released": True} if self.released else {}),
+                   **({} if self.t_last is None else {"t_last": self.t_last, "gaps": self.gaps,
+                                                      "periods_missed": self.periods_missed})})
+
+    def gaps_of(self, t: np.ndarray) -> np.ndarray | None:
+        """The periods missed before each of the samples with source times ``t`` (NaN: a
+        sample without one), counting from the last queued sample's; records them on the
+        session. :class:`InvalidInputError` (nothing recorded) if a time does not come after
+        the one before it."""
+        last, out = self.t_last, np.zeros(len(t), dtype=np.int64)
+        Ts = self.backend.plant.Ts
+        for i, ti in enumerate(t.tolist()):
+            if ti != ti:  # NaN: this sample carries no time
+                continue
+            if last is not None:
+                if not ti > last:
+                    where = f"samples[{i}].t" if len(t) > 1 else "t"
+                    raise InvalidInputError(f"{where}: {ti} does not come after the previous "
+                                            f"sample's t = {last} (source times increase)")
+                periods = (ti - last) / Ts
+                if periods > 1.5:
+                    out[i] = round(periods) - 1
+            last = ti
+        self.t_last = last
+        self.gaps += int(np.count_nonzero(out))
+        self.periods_missed += int(out.sum())
+        return out if out.any() else None

@@ -147,10 +147,11 @@ class SessionStore(Registry):
 
     # --- samples ------------------------------------------------------------------------
     def submit(self, s: Session, U: np.ndarray, Y: np.ndarray, transport: str,
-               outcome: Outcome | None = None) -> Job:
+               outcome: Outcome | None = None, t: np.ndarray | None = None) -> Job:
         """Queue samples ``U`` (n, nu), ``Y`` (n, ny) of the session's class on ``s`` in
         arrival order; returns the job, whose ``future`` is ``outcome`` or, by default, a new
-        asyncio future to await."""
+        asyncio future to await. ``t``: the samples' source times (NaN where absent): a
+        jump of more than 1.5 periods is a gap, counted and reported on the estimate."""
         if s.closed:
             raise s.closed_error()
         check_lengths(s.backend.plant, s.id, U, Y)
@@ -161,8 +162,12 @@ class SessionStore(Registry):
         if s.pending + n > self.settings.max_pending:
             raise BackloggedError(f"session {s.id!r} has {s.pending} samples queued; at most "
                              f"{self.settings.max_pending} (EVAP_MAX_PENDING)")
+        gaps = None if t is None else s.gaps_of(t)  # last check: raises before it records
+        if gaps is not None:
+            self.metrics.gaps.labels(transport=transport).inc(int(np.count_nonzero(gaps)))
         job = Job(s, U, Y, transport,
-                  outcome if outcome is not None else asyncio.get_running_loop().create_future())
+                  outcome if outcome is not None else asyncio.get_running_loop().create_future(),
+                  gaps=gaps)
         s.queue.push(job)
         s.last_seen, s.last_seen_at = job.arrived, time.time()
         s.rate.add(job.arrived, n)

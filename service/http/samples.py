@@ -28,7 +28,7 @@ async def apply_samples(store: SessionStore, session_id: str, raw: bytes,
     got = parse_samples(raw, most) if len(raw) < PARSE_OFF_LOOP_BYTES else \
         await asyncio.to_thread(parse_samples, raw, most)
     check_tags(s, got.plant, got.backend)
-    job = store.submit(s, got.U, got.Y, "http")
+    job = store.submit(s, got.U, got.Y, "http", t=got.t)
     estimates = await asyncio.shield(job.future)  # a client that goes away cancels nothing
     if got.batch:
         return {"estimates": [estimate_dict(e) for e in estimates]}

@@ -42,6 +42,7 @@ class Samples(NamedTuple):
     batch: bool  # the body was {"samples": [...]}
     plant: str | None  # the class it names, if any (Zenoh: of the session it creates)
     backend: str | None  # the backend it names, if any
+    t: np.ndarray | None = None  # (n,) source times [s], NaN where a sample has none
 
 
 def parse_samples(raw: bytes, max_samples: int | None = None) -> Samples:
@@ -69,8 +70,11 @@ def parse_samples(raw: bytes, max_samples: int | None = None) -> Samples:
         if tagged:
             raise InvalidInputError(f"samples[{tagged[0]}]: a batch names its plant and "
                                     "backend once, beside 'samples', not per sample")
+    t = None
+    if any(s.t is not None for s in samples):
+        t = np.array([np.nan if s.t is None else s.t for s in samples])
     return Samples(np.array([s.u for s in samples]), np.array([s.y for s in samples]), batch,
-                   body.plant, body.backend)
+                   body.plant, body.backend, t)
 
 
 def _same_lengths(samples: list) -> None:
@@ -87,6 +91,8 @@ def estimate_dict(est: Estimate) -> dict:
     out = {"k": est.k, "x_hat": est.x_hat.tolist(), "x_std": est.x_std.tolist()}
     if est.in_support is not None:
         out["in_support"] = est.in_support
+    if est.gap_periods is not None:
+        out["gap_periods"] = est.gap_periods
     return out
 
 
@@ -126,6 +132,8 @@ def session_info(s: Session) -> dict:
     model = s.backend.model_of(s.filter)
     if model is not None:
         out["model"] = model
+    if s.t_last is not None:
+        out["gaps"] = {"count": s.gaps, "periods_missed": s.periods_missed, "t_last": s.t_last}
     if s.restored is not None:
         out["restored_at_k"] = s.restored["at_k"]
         out["restored"] = s.restored

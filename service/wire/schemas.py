@@ -52,6 +52,9 @@ class Sample(_Body):
 
     u: Vector
     y: Vector
+    t: FiniteFloat | None = Field(
+        None, description="the sample's source time [s] (any origin, increasing): a jump of "
+        "more than 1.5 periods is a gap, reported on this sample's estimate (gap_periods)")
     plant: PlantName | None = Field(None, description=_PLANT_TAG)
     backend: BackendName | None = Field(None, description=_BACKEND_TAG)
 
@@ -72,6 +75,9 @@ class EstimateOut(BaseModel):
     in_support: bool | None = Field(
         None, description="meta_filter only: the sample's input u lies in the range the model "
                           "was trained on (bounds inclusive); false: the estimate extrapolates")
+    gap_periods: int | None = Field(
+        None, description="only after a gap: the sample periods missed between the previous "
+                          "sample's source time t and this one's (samples sent with t)")
 
 
 class EstimatesOut(BaseModel):
@@ -108,6 +114,12 @@ class RestoredOut(BaseModel):
                                     "false: samples after at_k were lost (see evap/<id>/error)")
 
 
+class GapsOut(BaseModel):
+    count: int = Field(description="jumps of more than 1.5 periods between samples' t")
+    periods_missed: int = Field(description="sample periods those jumps left out")
+    t_last: float = Field(description="the last queued sample's source time t [s]")
+
+
 class SessionInfo(SessionOut):
     created_at: float = Field(description="Unix time [s]")
     last_seen_at: float = Field(description="Unix time [s] of creation or the last sample")
@@ -118,6 +130,7 @@ class SessionInfo(SessionOut):
     n_outside_support: int | None = Field(
         None, description="meta_filter: samples applied whose input lay outside that range")
     model: ModelOut | None = Field(None, description="meta_filter: the model answering it")
+    gaps: GapsOut | None = Field(None, description="samples sent with t: the gaps seen")
     restored_at_k: int | None = Field(
         None, description="restored from a snapshot at start: the k it was restored at")
     restored: RestoredOut | None = Field(None, description="how it was restored, if it was")

@@ -269,7 +269,8 @@ class ZenohBridge:
             # Nobody awaits a Zenoh job: a failure is reported as it happens.
             failed = functools.partial(self._failed, sid)
             self._store.submit(s, got.U, got.Y, "zenoh",
-                               Reported(failed) if stamp is None else Stamped(failed, s, stamp))
+                               Reported(failed) if stamp is None else Stamped(failed, s, stamp),
+                               t=got.t)
         except EvapError as err:
             self._drop(sid, err)
 
