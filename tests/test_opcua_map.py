@@ -1,5 +1,6 @@
-"""The bridge's map file (every mistake is an error that names the key) and its sampling rule
-(the reading in force at the tick's time; gaps for Bad, stale, missing and non-numbers)."""
+"""The bridge's map file (every mistake is an error that names the key; the lengths of a
+plant's node lists are its class's) and its sampling rule (the reading in force at the tick's
+time; gaps for Bad, stale, missing and non-numbers)."""
 
 from __future__ import annotations
 
@@ -57,7 +58,8 @@ def test_a_zenoh_service(tmp_path, monkeypatch):
 @pytest.mark.parametrize("text, message", [
     (BRIDGE.replace("server", "sever") + PLANT, "unknown key(s) sever"),
     (BRIDGE + PLANT.replace('"ekf"', '"kalman"'), "backend = 'kalman'"),
-    (BRIDGE + PLANT.replace('y = ["ns=2;s=P7.P2"]', 'y = []'), "y: a list of 1 node"),
+    (BRIDGE + PLANT.replace('y = ["ns=2;s=P7.P2"]', 'y = []'),
+     "y: a list of 1 node(s) expected, one per output of plant class 'evaporator' (P2)"),
     (BRIDGE + PLANT.replace('"ns=2;s=P7.P2"]', '"P7.P2 on ns 2"]'), "not an OPC UA node id"),
     (BRIDGE + PLANT.replace("scale = 16.5", "scale = 0"), "scale = 0"),
     (BRIDGE + PLANT.replace('"evap-7"', '"evap/7"'), "session = 'evap/7'"),
@@ -92,6 +94,89 @@ def test_mistakes_are_errors_that_say_where(tmp_path, text, message):
         _load(tmp_path, text)
     assert message in str(e.value)
     assert str(tmp_path / "map.toml") in str(e.value)
+
+
+QT_PLANT = """
+[[plant]]
+session = "qt-1"
+plant = "quadruple_tank"
+u = ["ns=2;s=Q.v1", "ns=2;s=Q.v2"]
+y = ["ns=2;s=Q.y1", "ns=2;s=Q.y2"]
+x_hat = ["ns=2;s=Q.h1_hat", "ns=2;s=Q.h2_hat", "ns=2;s=Q.h3_hat", "ns=2;s=Q.h4_hat"]
+x_std = ["ns=2;s=Q.h1_std", "ns=2;s=Q.h2_std", "ns=2;s=Q.h3_std", "ns=2;s=Q.h4_std"]
+"""
+
+
+def test_a_plant_of_another_class(tmp_path):
+    cfg = _load(tmp_path, BRIDGE + QT_PLANT + PLANT)
+    qt, evap = cfg.plants
+    assert (qt.plant, evap.plant) == ("quadruple_tank", "evaporator")  # the default
+    assert (len(qt.u), len(qt.y), len(qt.x_hat), len(qt.x_std)) == (2, 2, 4, 4)
+    assert qt.plant_class.state_names == ("h1", "h2", "h3", "h4")
+
+
+@pytest.mark.parametrize("change, message", [
+    (('y = ["ns=2;s=Q.y1", "ns=2;s=Q.y2"]', 'y = ["ns=2;s=Q.y1"]'),
+     "session 'qt-1' y: a list of 2 node(s) expected, one per output of plant class "
+     "'quadruple_tank' (y1, y2), in that order; 1 given"),
+    (('"ns=2;s=Q.h3_hat", "ns=2;s=Q.h4_hat"]', ']'),
+     "x_hat: a list of 4 node(s) expected, one per state of plant class 'quadruple_tank' "
+     "(h1, h2, h3, h4), in that order; 2 given"),
+    (('u = ["ns=2;s=Q.v1", "ns=2;s=Q.v2"]', 'u = "ns=2;s=Q.v1"'),
+     "u: a list of 2 node(s) expected, one per input of plant class 'quadruple_tank' "
+     "(v1, v2), in that order; got str"),
+    (('x_std = ["ns=2;s=Q.h1_std", ', 'x_std = ['), "x_std: a list of 4 node(s)"),
+    (('plant = "quadruple_tank"', 'plant = "quadruple_tanks"'),
+     "plant = 'quadruple_tanks': unknown plant class 'quadruple_tanks'"),
+    (('plant = "quadruple_tank"', 'plant = "classes/missing.py"'),
+     "plant-class file"),
+    (('plant = "quadruple_tank"', 'plant = "quadruple_tank"\nparams = {UA2 = 7.1}'),
+     "params: unknown parameter 'UA2'"),
+])
+def test_a_plants_lists_follow_its_class(tmp_path, change, message):
+    with pytest.raises(MapError) as e:
+        _load(tmp_path, BRIDGE + QT_PLANT.replace(*change))
+    assert message in str(e.value)
+    assert str(tmp_path / "map.toml") in str(e.value)
+
+
+TWO_TANKS = """
+from plants.declaration import PlantClass
+
+def f(x, u, p, m):
+    q1 = p.a1 * m.sqrt(2 * 981 * m.fmax(x[0], 0.0))
+    q2 = p.a2 * m.sqrt(2 * 981 * m.fmax(x[1], 0.0))
+    return ((p.k * u[0] - q1) / 30.0, (q1 - q2) / 30.0)
+
+def h(x, u, p, m):
+    return (0.5 * x[1],)
+
+PLANT = PlantClass(
+    name="two_tanks", description="two tanks in series, the lower level measured", Ts=5.0,
+    states=[("h1", "cm", 0, 40), ("h2", "cm", 0, 40)],
+    inputs=[("v", "V", 0, None)], outputs=[("y", "V", None, None)],
+    params={"a1": (0.07, 0.1), "a2": (0.06, 0.1), "k": (3.3, 0.1)}, f=f, h=h,
+    x_s=[(9.9 / 0.07) ** 2 / 1962, (9.9 / 0.06) ** 2 / 1962], u_s=[3.0],
+    x0_spread=0.2, u_amplitude=[1.0], Q=[0.01, 0.01], R=[0.0025], P0=[4, 4], T=200)
+"""
+
+
+def test_a_plant_class_file_relative_to_the_map(tmp_path):
+    (tmp_path / "classes").mkdir()
+    (tmp_path / "classes" / "two_tanks.py").write_text(TWO_TANKS)
+    cfg = _load(tmp_path, BRIDGE + """
+[[plant]]
+session = "tt"
+plant = "classes/two_tanks.py"
+u = ["ns=2;s=T.v"]
+y = ["ns=2;s=T.y"]
+x_hat = ["ns=2;s=T.h1_hat", "ns=2;s=T.h2_hat"]
+x_band95 = ["ns=2;s=T.h1_band", "ns=2;s=T.h2_band"]
+""")
+    p = cfg.plants[0]
+    assert p.plant == "two_tanks" and p.x_std is None
+    assert p.x_band95 == ("ns=2;s=T.h1_band", "ns=2;s=T.h2_band")
+    assert p.write_nodes()[:4] == [*p.x_hat, *p.x_band95]
 
 
 def test_secrets_never_print(tmp_path):
@@ -159,6 +244,13 @@ def test_gaps(readings, t_wall, reason):
     good = {"ns=2;s=a": [(0.0, 190.0, "Good")], "ns=2;s=b": [(0.0, 100.0, "Good")]}
     got = sampling.take(_plant(), _histories({**good, **readings}), 1.0, t_wall)
     assert isinstance(got, sampling.Gap) and got.reason == reason
+
+
+def test_a_sample_has_the_classs_lengths(tmp_path):
+    p = _load(tmp_path, BRIDGE + QT_PLANT).plants[0]
+    h = _histories({n.node: [(0.0, 3.0 + j, "Good")] for j, n in enumerate(p.read_nodes())})
+    got = sampling.take(p, h, 1.0, 1001.0)
+    assert (got.u, got.y) == ((3.0, 4.0), (5.0, 6.0))
 
 
 def test_stale_off_and_a_scale_that_overflows():

@@ -19,19 +19,24 @@
 
     [[plant]]
     session = "evap-7"
+    plant = "evaporator"                     # its class: a built-in name or a plant-class file
     backend = "meta_filter"
     u = ["ns=2;s=Plant7.P100", {node = "ns=2;s=Plant7.F200", scale = 16.6667}]
     y = ["ns=2;s=Plant7.P2"]
     x_hat = ["ns=2;s=Plant7.X2_hat", "ns=2;s=Plant7.P2_hat"]
-    x_std = ["ns=2;s=Plant7.X2_std", "ns=2;s=Plant7.P2_std"]   # optional, 95 % half-widths
+    x_std = ["ns=2;s=Plant7.X2_std", "ns=2;s=Plant7.P2_std"]   # optional, one standard deviation
     in_support = "ns=2;s=Plant7.in_support"                      # optional, like k, status, gaps
 
-Every key is checked (an unknown key is an error: a typo must not silently do nothing), and
-every error names the file, the table and the key. Relative paths are relative to the map
-file. Secrets (the access key, the OPC UA password) are held in :class:`Secret`, which never
-prints its value. docs/opcua.md is the reference of every key.
+A plant's class (``plant``, default the evaporator) says how many nodes each list holds:
+``u`` one per input, ``y`` one per output, ``x_hat``, ``x_std`` (and ``x_band95``) one per
+state, in the class's order; a list of another length is an error naming the class's
+variables. Every key is checked (an unknown key is an error: a typo must not silently do
+nothing), and every error names the file, the table and the key. Relative paths are relative
+to the map file. Secrets (the access key, the OPC UA password) are held in :class:`Secret`,
+which never prints its value. docs/opcua.md is the reference of every key.
 
-Imports only the standard library and asyncua's NodeId parser.
+Imports the standard library, asyncua's NodeId parser and :mod:`plants.registry` (the
+classes' declarations: names and lengths).
 """
 
 from __future__ import annotations
@@ -46,6 +51,9 @@ from typing import Any
 from urllib.parse import urlparse
 
 from asyncua import ua
+
+from plants import registry
+from plants.declaration import PlantClass, PlantClassError
 
 BACKENDS = ("meta_filter", "ekf", "ekf_augmented")
 SESSION_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")  # the service's pattern (service.wire.schemas)
@@ -87,21 +95,28 @@ class PlantMap:
     backend: str | None  # None: the service's default backend
     params: dict[str, float] | None
     server: str
-    u: tuple[InputNode, InputNode]  # P100 [kPa], F200 [kg/min]
-    y: tuple[InputNode]  # P2 [kPa]
-    x_hat: tuple[str, str]  # X2 [%], P2 [kPa]
-    x_std: tuple[str, str] | None  # 95 % half-widths, same units
+    u: tuple[InputNode, ...]  # one per input of the class, in its order (its units)
+    y: tuple[InputNode, ...]  # one per output
+    x_hat: tuple[str, ...]  # one per state
+    x_std: tuple[str, ...] | None  # one standard deviation per state, same units
     in_support: str | None
     k: str | None
     status: str | None  # JSON text: the plant's counters and state
     gaps: str | None  # the number of gaps
     stale_s: float
+    plant_class: PlantClass = registry.builtin(registry.DEFAULT)
+    x_band95: tuple[str, ...] | None = None  # 95 % half-widths (1.96 standard deviations)
+
+    @property
+    def plant(self) -> str:
+        """The class's name: what the service knows it by (``"plant"`` of POST /sessions)."""
+        return self.plant_class.name
 
     def read_nodes(self) -> list[InputNode]:
         return [*self.u, *self.y]
 
     def write_nodes(self) -> list[str]:
-        out = [*self.x_hat, *(self.x_std or ())]
+        out = [*self.x_hat, *(self.x_std or ()), *(self.x_band95 or ())]
         return out + [n for n in (self.in_support, self.k, self.status, self.gaps) if n]
 
 
@@ -159,8 +174,8 @@ ZENOH_SCHEMES = ("tcp/", "tls/", "quic/", "udp/")
 _SECURITY_KEYS = {"policy", "mode", "certificate", "private_key", "server_certificate",
                   "rejected_dir", "application_uri", "user", "password", "password_env",
                   "password_file"}
-_PLANT_KEYS = {"session", "backend", "params", "server", "u", "y", "x_hat", "x_std",
-               "in_support", "k", "status", "gaps", "stale_s"}
+_PLANT_KEYS = {"session", "plant", "backend", "params", "server", "u", "y", "x_hat", "x_std",
+               "x_band95", "in_support", "k", "status", "gaps", "stale_s"}
 DEFAULT_APPLICATION_URI = "urn:evap-metafilter:opcua-bridge"
 
 
@@ -202,7 +217,7 @@ def parse(doc: dict[str, Any], path: Path) -> BridgeConfig:
     plants_raw = doc.get("plant")
     if not isinstance(plants_raw, list) or not plants_raw:
         raise MapError(f"{where}: no [[plant]] table: map at least one plant")
-    plants = tuple(_plant(p, i, server, stale_s, where) for i, p in enumerate(plants_raw, 1))
+    plants = tuple(_plant(p, i, server, stale_s, path) for i, p in enumerate(plants_raw, 1))
     seen: set[str] = set()
     for p in plants:
         if zenoh and p.params:
@@ -275,7 +290,8 @@ def _security(doc: dict, path: Path) -> Security:
                     password)
 
 
-def _plant(p: object, i: int, server: str | None, stale_s: float, where: str) -> PlantMap:
+def _plant(p: object, i: int, server: str | None, stale_s: float, path: Path) -> PlantMap:
+    where = str(path)
     here = f"{where} [[plant]] #{i}"
     if not isinstance(p, dict):
         raise MapError(f"{here}: a table expected")
@@ -287,26 +303,37 @@ def _plant(p: object, i: int, server: str | None, stale_s: float, where: str) ->
     backend = _get(p, "backend", str, here, None)
     if backend is not None and backend not in BACKENDS:
         raise MapError(f"{here} backend = {backend!r}: one of {', '.join(BACKENDS)}")
+    cls = _plant_class(p, path, here)
     params = _get(p, "params", dict, here, None)
     if params is not None and not all(isinstance(v, int | float) and not isinstance(v, bool)
                                       for v in params.values()):
         raise MapError(f"{here} params: numbers only, e.g. params = {{UA2 = 7.1}}")
+    if params:
+        try:
+            cls.param_vector(params)
+        except ValueError as exc:
+            raise MapError(f"{here} params: {exc} (plant class {cls.name!r})") from None
     srv = _opc_url(_get(p, "server", str, here, server), f"{here} server")
     if srv is None:
         raise MapError(f"{here}: no server: set [bridge] server or the plant's own server")
-    u = tuple(_input(v, f"{here} u[{j}]") for j, v in enumerate(_list(p, "u", 2, here)))
-    y = tuple(_input(v, f"{here} y[{j}]") for j, v in enumerate(_list(p, "y", 1, here)))
-    x_hat = tuple(_node(v, f"{here} x_hat[{j}]") for j, v in enumerate(_list(p, "x_hat", 2,
-                                                                              here)))
-    x_std = None
-    if "x_std" in p:
-        x_std = tuple(_node(v, f"{here} x_std[{j}]")
-                      for j, v in enumerate(_list(p, "x_std", 2, here)))
+    u = tuple(_input(v, f"{here} u[{j}]")
+              for j, v in enumerate(_list(p, "u", cls, cls.input_names, "input", here)))
+    y = tuple(_input(v, f"{here} y[{j}]")
+              for j, v in enumerate(_list(p, "y", cls, cls.output_names, "output", here)))
+
+    def per_state(key: str) -> tuple[str, ...]:
+        return tuple(_node(v, f"{here} {key}[{j}]")
+                     for j, v in enumerate(_list(p, key, cls, cls.state_names, "state", here)))
+
+    x_hat = per_state("x_hat")
+    x_std = per_state("x_std") if "x_std" in p else None
+    x_band95 = per_state("x_band95") if "x_band95" in p else None
     singles = {name: _node(p[name], f"{here} {name}") if name in p else None
                for name in ("in_support", "k", "status", "gaps")}
     own_stale = _non_negative(_get(p, "stale_s", (int, float), here, stale_s), f"{here} stale_s")
     plant = PlantMap(session, backend, {k: float(v) for k, v in params.items()} if params else
-                     None, srv, u, y, x_hat, x_std, stale_s=float(own_stale), **singles)
+                     None, srv, u, y, x_hat, x_std, stale_s=float(own_stale), plant_class=cls,
+                     x_band95=x_band95, **singles)
     nodes = [n.node for n in plant.read_nodes()] + plant.write_nodes()
     dup = {n for n in nodes if nodes.count(n) > 1}
     if dup:
@@ -338,10 +365,25 @@ def _node(v: object, here: str) -> str:
                        "\"ns=2;i=1005\")") from None
 
 
-def _list(p: dict, key: str, n: int, here: str) -> list:
-    v = p.get(key)
+def _plant_class(p: dict, path: Path, here: str) -> PlantClass:
+    """The plant's class: a built-in name, or a plant-class file relative to the map."""
+    spec = _get(p, "plant", str, here, registry.DEFAULT)
+    is_file = spec.endswith(".py") or "/" in spec or os.sep in spec  # else a class's name
+    try:
+        return registry.load(_resolve(spec, path) if is_file else spec)
+    except PlantClassError as exc:
+        raise MapError(f"{here} plant = {spec!r}: {exc}") from None
+
+
+def _list(p: dict, key: str, cls: PlantClass, names: tuple[str, ...], what: str,
+          here: str) -> list:
+    """The list of nodes ``key``: one per ``what`` of the class (``names``, in order)."""
+    n, v = len(names), p.get(key)
     if not isinstance(v, list) or len(v) != n:
-        raise MapError(f"{here} {key}: a list of {n} node(s) expected")
+        got = f"{len(v)} given" if isinstance(v, list) else "none given" if v is None else \
+            f"got {type(v).__name__}"
+        raise MapError(f"{here} {key}: a list of {n} node(s) expected, one per {what} of plant "
+                       f"class {cls.name!r} ({', '.join(names)}), in that order; {got}")
     return v
 
 

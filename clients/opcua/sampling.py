@@ -61,8 +61,8 @@ class NodeHistory:
 
 @dataclass(frozen=True, slots=True)
 class Sample:
-    u: tuple[float, float]
-    y: tuple[float]
+    u: tuple[float, ...]  # one per input of the plant's class
+    y: tuple[float, ...]  # one per output
     source_time: float  # Unix [s]: the newest of its values' source timestamps
 
 
@@ -95,7 +95,8 @@ def take(plant: PlantMap, histories: dict[str, NodeHistory], t_mono: float,
     for v, node in zip(values, plant.read_nodes(), strict=True):
         if not math.isfinite(v):  # a finite reading can overflow its scale
             return Gap("not_a_number", node.node, f"{v} after scale and offset")
-    return Sample((values[0], values[1]), (values[2],), max(times))
+    nu = len(plant.u)
+    return Sample(tuple(values[:nu]), tuple(values[nu:]), max(times))
 
 
 def _check(node: InputNode, r: Reading | None, stale_s: float, t_wall: float) -> Gap | None:
