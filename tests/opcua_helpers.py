@@ -148,16 +148,20 @@ def start_bridge(map_path: Path, log: Path, **env: str) -> BridgeProcess:
 
 def plant_table(plant: ThreadedPlant, i: int, session: str, backend: str | None,
                 f200_scale: float = 1.0, extra: str = "") -> str:
-    """A [[plant]] table mapping every node of plant ``i`` of ``plant``."""
-    n = plant.srv.node_id
-    f200 = f'"{n(i, "F200")}"' if f200_scale == 1.0 else \
-        f'{{node = "{n(i, "F200")}", scale = {f200_scale!r}}}'
+    """A [[plant]] table mapping every node of plant ``i`` of ``plant``, of its class (with
+    ``f200_scale`` on the evaporator's F200)."""
+    n, pc = plant.srv.node_id, plant.srv.cls
+
+    def nodes(names):
+        return ", ".join(f'"{n(i, name)}"' if name != "F200" or f200_scale == 1.0 else
+                         f'{{node = "{n(i, name)}", scale = {f200_scale!r}}}' for name in names)
+
     return "\n".join([
-        "[[plant]]", f'session = "{session}"',
+        "[[plant]]", f'session = "{session}"', f'plant = "{pc.name}"',
         *([f'backend = "{backend}"'] if backend else []),
-        f'u = ["{n(i, "P100")}", {f200}]', f'y = ["{n(i, "P2")}"]',
-        f'x_hat = ["{n(i, "X2_hat")}", "{n(i, "P2_hat")}"]',
-        f'x_std = ["{n(i, "X2_std")}", "{n(i, "P2_std")}"]',
+        f"u = [{nodes(pc.input_names)}]", f"y = [{nodes(pc.output_names)}]",
+        f"x_hat = [{nodes(x + '_hat' for x in pc.state_names)}]",
+        f"x_std = [{nodes(x + '_std' for x in pc.state_names)}]",
         *(f'{name} = "{n(i, name)}"' for name in ("in_support", "k", "status", "gaps")),
         extra, ""])
 
@@ -195,30 +199,32 @@ def drive(plant: ThreadedPlant, steps: int, plants: tuple[int, ...] = (0,)) -> N
 
 
 def reconstruct(plant: ThreadedPlant, i: int, writes: list[dict]):
-    """``U`` (n, 2), ``Y`` (n, 1) of the samples behind ``writes`` (estimates written to plant
-    ``i``), from the plant's own record of each sample (in the class's units, whatever unit
-    its F200 node uses), found by the estimate's source timestamp."""
+    """``U`` (n, nu), ``Y`` (n, ny) of the samples behind ``writes`` (estimates written to
+    plant ``i``), from the plant's own record of each sample (in the class's units, whatever
+    unit its F200 node uses), found by the estimate's source timestamp."""
     U, Y = [], []
     for w in writes:
         step = plant.step_at(i, w["source_time"])
         assert step is not None, f"no sample of plant {i} at {w['source_time']}"
         _, u, y, _ = step
         U.append(u)
-        Y.append([y])
+        Y.append(y)
     return np.array(U), np.array(Y)
 
 
 def post_direct(url: str, backend: str, U: np.ndarray, Y: np.ndarray,
-                session: str = "direct") -> list[dict]:
+                session: str = "direct", plant: str | None = None) -> list[dict]:
     """The same samples straight to the service, one request each (as the bridge sends them
-    when it is not behind): the estimates it answers."""
+    when it is not behind): the estimates it answers. ``plant``: the session's class (None:
+    the service's default)."""
+    body = {"backend": backend, "session_id": session, **({"plant": plant} if plant else {})}
     with httpx.Client(base_url=url, timeout=60.0) as http:
-        r = http.post("/sessions", json={"backend": backend, "session_id": session})
+        r = http.post("/sessions", json=body)
         assert r.status_code == 201, r.text
         out = []
         for u, y in zip(U, Y, strict=True):
             r = http.post(f"/sessions/{session}/samples",
-                          json={"u": [float(v) for v in u], "y": [float(y[0])]})
+                          json={"u": [float(v) for v in u], "y": [float(v) for v in y]})
             assert r.status_code == 200, r.text
             out.append(r.json())
         http.delete(f"/sessions/{session}")

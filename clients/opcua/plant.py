@@ -1,40 +1,46 @@
-"""``python -m clients.opcua_plant``: simulated plants of the class, served over OPC UA.
+"""``python -m clients.opcua_plant``: simulated plants of a class, served over OPC UA.
 
     python -m clients.opcua_plant --plants 3 --inputs prbs,steps,operating --port 4840 \\
         --write-map bridge.toml
+    python -m clients.opcua_plant --plant quadruple_tank --plants 2 --write-map qt.toml
 
-Each plant is an instance of the class drawn and simulated by the project's simulator
+Each plant is an instance of the class (``--plant``: a built-in name or a plant-class file,
+default the evaporator) drawn and simulated by the project's simulator
 (:mod:`training.simulate`: parameters, initial state, inputs of a kind of SPEC 1.4, process and
 measurement noise), continued chunk after chunk so that it runs for as long as the server does.
-Plant ``i`` (from 1) has, in the namespace ``urn:evap-metafilter:plants``:
+Plant ``i`` (from 1) has, in the namespace ``urn:evap-metafilter:plants``, nodes named after
+the class's variables (the evaporator's in brackets):
 
-- ``Plant<i>.P100``, ``Plant<i>.F200`` (the inputs) and ``Plant<i>.P2`` (the measurement y),
-  written at every sample with the sample's time as their source timestamp;
-- ``Plant<i>.X2_true``, ``Plant<i>.P2_true``: the true state, to compare with;
-- writable nodes for the bridge: ``X2_hat``, ``P2_hat``, ``X2_std``, ``P2_std`` (Double),
-  ``in_support`` (Boolean), ``k`` (Int64), ``status`` (String), ``gaps`` (Int64).
+- ``Plant<i>.<input>`` (``P100``, ``F200``) and ``Plant<i>.<output>`` (``P2``, the
+  measurement y), written at every sample with the sample's time as their source timestamp;
+- ``Plant<i>.<state>_true`` (``X2_true``, ``P2_true``): the true state, to compare with;
+- writable nodes for the bridge: ``<state>_hat``, ``<state>_std`` (``X2_hat``, ``P2_hat``,
+  ``X2_std``, ``P2_std``; Double), ``in_support`` (Boolean), ``k`` (Int64), ``status``
+  (String), ``gaps`` (Int64).
 
 The clock is real time (a sample every ``--period`` seconds) or ``manual``: the plants step
 only when :meth:`PlantServer.advance` is called (tests) or the ``Plants.Advance(n)`` method is
-called over OPC UA. ``--f200-unit t/h`` reports F200 as a plant might, so that the map's
-``scale`` has something to do. The server keeps the estimates the bridge writes (per plant, by
-the sample they belong to) and, in real time, logs their RMSE against the true state.
+called over OPC UA. ``--f200-unit t/h`` (the evaporator only) reports F200 as a plant might,
+so that the map's ``scale`` has something to do. The server keeps the estimates the bridge
+writes (per plant, by the sample they belong to) and, in real time, logs their RMSE against
+the true state, per state.
 
 Security: ``--certificate``/``--private-key`` serve only Basic256Sha256 endpoints; client
 certificates are trusted when they are in ``--trust``; a refused one is saved under
 ``rejected/`` beside it, and the log says which file to move to trust it. ``--user`` with
 ``--password-env`` or ``--password-file`` requires that user (compared in constant time).
 
-Imports the training simulator, plants.evaporator (the class's constants) and asyncua.
+Imports the training simulator, plants.registry (the classes) and asyncua.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
+import functools
 import hashlib
 import hmac
+import json
 import logging
 import math
 import os
@@ -54,62 +60,98 @@ from asyncua.crypto.validator import CertificateValidator, CertificateValidatorO
 from asyncua.server.user_managers import UserManager
 
 from clients.opcua.certs import der, describe, thumbprint
-from plants import evaporator as cls
-from training.simulate import DEFAULT_PRIOR, INPUT_KINDS, sample_inputs, sample_instances, simulate
+from plants import registry
+from plants.declaration import PlantClass, PlantClassError
+from training.simulate import (
+    INPUT_KINDS,
+    class_prior,
+    outputs,
+    resolved,
+    sample_inputs,
+    sample_instances,
+    simulate,
+)
 
 log = logging.getLogger("evap.opcua.plant_server")
 
 NAMESPACE = "urn:evap-metafilter:plants"
 APPLICATION_URI = "urn:evap-metafilter:opcua-plant"
-READ_NODES = ("P100", "F200", "P2", "X2_true", "P2_true")
-WRITE_NODES = {"X2_hat": ua.VariantType.Double, "P2_hat": ua.VariantType.Double,
-               "X2_std": ua.VariantType.Double, "P2_std": ua.VariantType.Double,
-               "in_support": ua.VariantType.Boolean, "k": ua.VariantType.Int64,
-               "status": ua.VariantType.String, "gaps": ua.VariantType.Int64}
 F200_UNITS = {"kg/min": 1.0, "t/h": 60.0 / 1000.0}  # plant value = class value * factor
 KEEP = 3600  # samples and writes remembered per plant (an hour at 1 s), by default
+BRIDGE_NODES = {"in_support": ua.VariantType.Boolean, "k": ua.VariantType.Int64,
+                "status": ua.VariantType.String, "gaps": ua.VariantType.Int64}
+
+
+def read_nodes(pc: PlantClass) -> tuple[str, ...]:
+    """What a plant of class ``pc`` serves: its inputs, its outputs, its true state
+    (the evaporator: P100, F200, P2, X2_true, P2_true)."""
+    return (*pc.input_names, *pc.output_names, *(f"{x}_true" for x in pc.state_names))
+
+
+def write_nodes(pc: PlantClass) -> dict[str, ua.VariantType]:
+    """The nodes the bridge writes: per state ``<state>_hat`` and ``<state>_std``, then
+    in_support, k, status, gaps (the evaporator: X2_hat, P2_hat, X2_std, P2_std, ...)."""
+    per_state = {f"{x}{end}": ua.VariantType.Double
+                 for end in ("_hat", "_std") for x in pc.state_names}
+    return {**per_state, **BRIDGE_NODES}
+
+
+def check_node_names(pc: PlantClass) -> None:
+    """A class whose variables' node names collide (an output named like an input, or like
+    ``<state>_hat``) cannot be served: say which."""
+    names = [*read_nodes(pc), *write_nodes(pc)]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"plant class {pc.name!r}: node name(s) {', '.join(dup)} would be used "
+                         "twice (inputs, outputs, <state>_true, <state>_hat, <state>_std and "
+                         "in_support, k, status, gaps are one folder): rename the variables")
 
 
 class SimulatedPlants:
-    """``n`` instances of the class, all of one input kind, stepped one sample at a time.
+    """``n`` instances of the class ``plant``, all of one input kind, stepped one sample at a
+    time.
 
     The first ``chunk`` samples are :func:`training.simulate.sample_instances` (an accepted
     instance: its trajectory stays in the physical range); each next chunk continues the
     trajectory with new inputs of the same kind and new noise, through the same
-    :func:`training.simulate.simulate`.
+    :func:`training.simulate.simulate` and :func:`training.simulate.outputs`.
     """
 
-    def __init__(self, n: int, inputs: str = "prbs", seed: int = 0, chunk: int = 500):
+    def __init__(self, n: int, inputs: str = "prbs", seed: int = 0, chunk: int = 500,
+                 plant: str | PlantClass = registry.DEFAULT):
         if inputs not in INPUT_KINDS:
             raise ValueError(f"unknown input kind {inputs!r}: one of {', '.join(INPUT_KINDS)}")
         self.n, self.chunk = n, chunk
         self.gen = torch.Generator().manual_seed(seed)
-        self.prior = dataclasses.replace(DEFAULT_PRIOR, inputs=inputs)
+        self.prior = class_prior(plant, inputs=inputs)
+        self.cls = self.prior.cls
         first = sample_instances(n, chunk, self.gen, self.prior)
-        self.params = first["params"]  # (n, 19)
+        self.params = first["params"]  # (n, n_params)
         self._u, self._x, self._y = first["u"], first["x"], first["y"]
         self._i = 0  # index in the chunk
 
     def step(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The current sample: ``u`` (n, 2), ``y`` (n,), true ``x`` (n, 2); then advance."""
+        """The current sample: ``u`` (n, nu), ``y`` (n, ny), true ``x`` (n, nx); then
+        advance."""
         if self._i == self.chunk:
             self._next_chunk()
         i = self._i
         self._i += 1
-        return self._u[:, i].numpy(), self._y[:, i, 0].numpy(), self._x[:, i].numpy()
+        return self._u[:, i].numpy(), self._y[:, i].numpy(), self._x[:, i].numpy()
 
     def _next_chunk(self) -> None:
-        q_std = torch.tensor(self.prior.q_diag, dtype=torch.float64).sqrt()
+        r, pc = resolved(self.prior), self.cls
+        q_std = r["q"].sqrt()
         n, T = self.n, self.chunk
         # x0 of the next chunk: one more step of the last sample (its input held, its noise).
-        u_last = self._u[:, -1:].expand(n, 2, 2)
-        w_last = torch.randn(n, 2, 2, generator=self.gen, dtype=torch.float64) * q_std
-        x0 = simulate(self.params, self._x[:, -1], u_last, w_last, self.prior.Ts)[:, 1]
+        u_last = self._u[:, -1:].expand(n, 2, pc.nu)
+        w_last = torch.randn(n, 2, pc.nx, generator=self.gen, dtype=torch.float64) * q_std
+        x0 = simulate(self.params, self._x[:, -1], u_last, w_last, r["Ts"], pc)[:, 1]
         u = sample_inputs(n, T, self.gen, self.prior)
-        w = torch.randn(n, T, 2, generator=self.gen, dtype=torch.float64) * q_std
-        v = torch.randn(n, T, 1, generator=self.gen, dtype=torch.float64) * self.prior.r_var ** .5
-        x = simulate(self.params, x0, u, w, self.prior.Ts)
-        self._u, self._x, self._y, self._i = u, x, x[..., 1:2] + v, 0
+        w = torch.randn(n, T, pc.nx, generator=self.gen, dtype=torch.float64) * q_std
+        v = torch.randn(n, T, pc.ny, generator=self.gen, dtype=torch.float64) * r["r"].sqrt()
+        x = simulate(self.params, x0, u, w, r["Ts"], pc)
+        self._u, self._x, self._y, self._i = u, x, outputs(self.params, x, u, pc) + v, 0
 
 
 class PlantServer:
@@ -120,11 +162,14 @@ class PlantServer:
                  certificate: Path | None = None, private_key: Path | None = None,
                  trust: Path | None = None, user: str | None = None,
                  password: str | None = None, application_uri: str = APPLICATION_URI,
-                 keep: int = KEEP):
+                 keep: int = KEEP, plant: str | PlantClass = registry.DEFAULT):
         self.n, self.url = n, f"opc.tcp://{host}:{port}/"
-        self.f200_factor = F200_UNITS[f200_unit]
+        self.cls = registry.load(plant)
+        check_node_names(self.cls)
+        self.read_nodes, self.write_nodes = read_nodes(self.cls), write_nodes(self.cls)
+        self.unit_factors = _unit_factors(self.cls, f200_unit)  # input name -> served / class
         kinds = [inputs[i % len(inputs)] for i in range(n)]
-        self.groups = {kind: SimulatedPlants(kinds.count(kind), kind, seed + j)
+        self.groups = {kind: SimulatedPlants(kinds.count(kind), kind, seed + j, plant=self.cls)
                        for j, kind in enumerate(dict.fromkeys(kinds))}
         # plant i -> (its group, its row in the group)
         rows: dict[str, int] = {}
@@ -181,12 +226,12 @@ class PlantServer:
                                 [ua.VariantType.Int64])
         for i in range(self.n):
             obj = await folder.add_object(ua.NodeId(f"Plant{i + 1}", self.ns), f"Plant{i + 1}")
-            for name in READ_NODES:
+            for name in self.read_nodes:
                 v = await obj.add_variable(ua.NodeId(f"Plant{i + 1}.{name}", self.ns), name,
                                            ua.Variant(), datatype=ua.NodeId(ua.ObjectIds.Double))
                 await v.write_value(ua.DataValue(StatusCode=ua.StatusCode(
                     ua.StatusCodes.BadWaitingForInitialData)))  # no sample yet
-            for name, vt in WRITE_NODES.items():
+            for name, vt in self.write_nodes.items():
                 v = await obj.add_variable(ua.NodeId(f"Plant{i + 1}.{name}", self.ns), name,
                                            ua.Variant(), datatype=ua.NodeId(vt.value))
                 await v.set_writable()
@@ -234,16 +279,22 @@ class PlantServer:
         for i, (kind, row) in enumerate(self.where):
             u, y, x = (a[row] for a in rows[kind])
             steps = self.steps[i]
-            steps[_time_key(now)] = (now, u.copy(), float(y), x.copy())
+            steps[_time_key(now)] = (now, u.copy(), y.copy(), x.copy())
             if len(steps) > self.keep:
                 del steps[next(iter(steps))]  # the oldest (dicts keep insertion order)
-            values = {"P100": u[0], "F200": u[1] * self.f200_factor, "P2": y,
-                      "X2_true": x[0], "P2_true": x[1]}
-            for name, value in values.items():
+            for name, value in self._served(u, y, x):
                 status = self.status.get((i, name), ua.StatusCode(ua.StatusCodes.Good))
                 dv = ua.DataValue(ua.Variant(float(value), ua.VariantType.Double),
                                   StatusCode=status, SourceTimestamp=stamp, ServerTimestamp=stamp)
                 await iserver.write_attribute_value(ua.NodeId(f"Plant{i + 1}.{name}", self.ns), dv)
+
+    def _served(self, u, y, x) -> list[tuple[str, float]]:
+        """One plant's sample as (node name, value): inputs in the served units, outputs,
+        true states."""
+        pc, f = self.cls, self.unit_factors
+        return [*((n, v * f.get(n, 1.0)) for n, v in zip(pc.input_names, u, strict=True)),
+                *zip(pc.output_names, y, strict=True),
+                *((f"{n}_true", v) for n, v in zip(pc.state_names, x, strict=True))]
 
     def set_status(self, i: int, name: str, status: int | None) -> None:
         """From the next sample on, plant ``i``'s node ``name`` carries ``status`` (a
@@ -263,7 +314,7 @@ class PlantServer:
                     not res.is_good() or "." not in ident:
                 continue
             obj, name = ident.split(".", 1)
-            if not obj.startswith("Plant") or name not in WRITE_NODES:
+            if not obj.startswith("Plant") or name not in self.write_nodes:
                 continue
             rec = by_plant.setdefault(int(obj[5:]) - 1, {})
             rec[name] = wv.Value.Value.Value if wv.Value.Value is not None else None
@@ -274,8 +325,9 @@ class PlantServer:
                 self.writes[i].append(rec)
 
     def estimates(self, i: int) -> list[dict]:
-        """Plant ``i``'s estimate writes in order (those with ``X2_hat``)."""
-        return [w for w in self.writes[i] if "X2_hat" in w]
+        """Plant ``i``'s estimate writes in order (those with the first state's ``_hat``)."""
+        first = f"{self.cls.state_names[0]}_hat"
+        return [w for w in self.writes[i] if first in w]
 
     def step_at(self, i: int, source_time: float) -> tuple | None:
         """Plant ``i``'s sample ``(time, u, y, x)`` whose source timestamp is ``source_time``
@@ -288,20 +340,35 @@ class PlantServer:
         return None
 
     def report(self) -> str:
+        names = self.cls.state_names
         parts = []
         for i in range(self.n):
             err = []
             for w in self.estimates(i)[-1000:]:
                 s = w.get("source_time") and self.step_at(i, w["source_time"])
-                if s:
-                    err.append((w["X2_hat"] - s[3][0], w["P2_hat"] - s[3][1]))
+                if s and all(isinstance(w.get(f"{x}_hat"), float) for x in names):
+                    err.append([w[f"{x}_hat"] - s[3][j] for j, x in enumerate(names)])
             if err:
                 rmse = np.sqrt(np.mean(np.square(err), axis=0))
-                parts.append(f"Plant{i + 1} ({self.kinds[i]}): {len(err)} estimates, RMSE "
-                             f"X2 {rmse[0]:.2f} P2 {rmse[1]:.2f}")
+                per = " ".join(f"{x} {r:.2f}" for x, r in zip(names, rmse, strict=True))
+                parts.append(f"Plant{i + 1} ({self.kinds[i]}): {len(err)} estimates, RMSE {per}")
             else:
                 parts.append(f"Plant{i + 1} ({self.kinds[i]}): no estimates yet")
         return "; ".join(parts)
+
+
+def _unit_factors(pc: PlantClass, f200_unit: str) -> dict[str, float]:
+    """Served value = class value * factor, by input name: F200 in ``f200_unit`` (the
+    evaporator's option; another class serves every input in its own unit)."""
+    if f200_unit not in F200_UNITS:
+        raise ValueError(f"f200_unit {f200_unit!r}: one of {', '.join(F200_UNITS)}")
+    if pc.name != "evaporator" or "F200" not in pc.input_names:
+        if f200_unit != "kg/min":
+            raise ValueError(f"--f200-unit is the evaporator's (its F200 input); plant class "
+                             f"{pc.name!r} serves its inputs in their own units "
+                             f"({', '.join(f'{v.name} [{v.unit}]' for v in pc.inputs)})")
+        return {}
+    return {"F200": F200_UNITS[f200_unit]}
 
 
 def _time_key(t: float) -> int:
@@ -363,20 +430,33 @@ def write_map(path: Path, srv: PlantServer, service: str, backend: str | None,
                   f'server_certificate = "{cert.resolve()}"',
                   *([f'user = "{srv.user}"', 'password_env = "EVAP_OPCUA_PASSWORD"']
                     if srv.user else []), ""]
-    scale = 1.0 / srv.f200_factor
+    pc = srv.cls
+    spec = json.dumps(registry.spec_of(pc))  # a built-in name or the file's absolute path
     for i in range(srv.n):
-        f200 = f'"{srv.node_id(i, "F200")}"' if scale == 1.0 else \
-            f'{{node = "{srv.node_id(i, "F200")}", scale = {scale!r}}}'
-        lines += ["[[plant]]", f'session = "{session_prefix}{i + 1}"']
+        node = functools.partial(srv.node_id, i)
+        lines += ["[[plant]]", f'session = "{session_prefix}{i + 1}"', f"plant = {spec}"]
         if backend:
             lines.append(f'backend = "{backend}"')
-        lines += [f'u = ["{srv.node_id(i, "P100")}", {f200}]',
-                  f'y = ["{srv.node_id(i, "P2")}"]',
-                  f'x_hat = ["{srv.node_id(i, "X2_hat")}", "{srv.node_id(i, "P2_hat")}"]',
-                  f'x_std = ["{srv.node_id(i, "X2_std")}", "{srv.node_id(i, "P2_std")}"]',
-                  *(f'{name} = "{srv.node_id(i, name)}"'
-                    for name in ("in_support", "k", "status", "gaps")), ""]
+        lines += [_nodes("u", [_input_node(node(n), srv.unit_factors.get(n, 1.0))
+                               for n in pc.input_names], pc.inputs),
+                  _nodes("y", [f'"{node(n)}"' for n in pc.output_names], pc.outputs),
+                  _nodes("x_hat", [f'"{node(x + "_hat")}"' for x in pc.state_names], pc.states),
+                  _nodes("x_std", [f'"{node(x + "_std")}"' for x in pc.state_names], pc.states,
+                         "one standard deviation"),
+                  *(f'{name} = "{node(name)}"' for name in BRIDGE_NODES), ""]
     path.write_text("\n".join(lines))
+
+
+def _input_node(node_id: str, factor: float) -> str:
+    """An input node of the map: with the scale back to the class's unit when it is served in
+    another."""
+    return f'"{node_id}"' if factor == 1.0 else f'{{node = "{node_id}", scale = {1.0 / factor!r}}}'
+
+
+def _nodes(key: str, items: list[str], variables, what: str = "") -> str:
+    """``key = [...]`` with a comment naming the class's variables and units, in order."""
+    names = ", ".join(f"{v.name} [{v.unit}]" if v.unit else v.name for v in variables)
+    return f"{key} = [{', '.join(items)}]  # {names}{'; ' + what if what else ''}"
 
 
 def _secret(env: str | None, file: Path | None) -> str | None:
@@ -393,9 +473,13 @@ def _secret(env: str | None, file: Path | None) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m clients.opcua_plant",
-        description="Serve simulated plants of the evaporator class over OPC UA (one object "
-                    "Plant<i> per plant: P100, F200, P2, the true state, and nodes for the "
-                    "bridge's estimates). See docs/opcua.md.")
+        description="Serve simulated plants of a class over OPC UA (one object Plant<i> per "
+                    "plant: its inputs, outputs, true state <state>_true, and nodes for the "
+                    "bridge's estimates <state>_hat, <state>_std; the evaporator's: P100, "
+                    "F200, P2, X2_true, ...). See docs/opcua.md.")
+    p.add_argument("--plant", default=registry.DEFAULT,
+                   help="the plants' class: a built-in name "
+                        f"({', '.join(registry.BUILTIN)}) or a plant-class file")
     p.add_argument("--plants", type=int, default=1, help="how many plants")
     p.add_argument("--inputs", default="prbs",
                    help=f"input kind(s) of SPEC 1.4, comma-separated, cycled over the plants "
@@ -403,12 +487,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback)")
     p.add_argument("--port", type=int, default=4840)
-    p.add_argument("--period", type=float, default=cls.TS,
-                   help="seconds between samples (the class's Ts = 1 s)")
+    p.add_argument("--period", type=float, default=None,
+                   help="seconds between samples (default the class's Ts: the evaporator's "
+                        "1 s, the quadruple tank's 5 s)")
     p.add_argument("--clock", choices=["realtime", "manual"], default="realtime",
                    help="manual: step only when the Plants.Advance(n) method is called")
     p.add_argument("--f200-unit", choices=list(F200_UNITS), default="kg/min",
-                   help="unit of the F200 node (the class's is kg/min)")
+                   help="the evaporator only: unit of the F200 node (the class's is kg/min)")
     p.add_argument("--write-map", type=Path, help="write a bridge map file for these plants")
     p.add_argument("--service", default="http://127.0.0.1:8000", help="(for --write-map)")
     p.add_argument("--backend", default="meta_filter", help="(for --write-map)")
@@ -441,10 +526,19 @@ def main(argv: list[str] | None = None) -> int:
     password = _secret(a.password_env, a.password_file)
     if bool(a.user) != bool(password):
         p.error("--user needs --password-env or --password-file")
+    try:
+        pc = registry.load(a.plant)
+    except PlantClassError as exc:
+        p.error(f"--plant {a.plant}: {exc}")
+    a.period = pc.Ts if a.period is None else a.period
     if a.plants < 1 or a.keep < 1 or not math.isfinite(a.period) or a.period <= 0:
         p.error("--plants >= 1, --keep >= 1 and --period > 0")
-    srv = PlantServer(a.plants, a.port, a.host, kinds, a.seed, a.f200_unit, a.certificate,
-                      a.private_key, a.trust, a.user, password, a.application_uri, a.keep)
+    try:
+        srv = PlantServer(a.plants, a.port, a.host, kinds, a.seed, a.f200_unit, a.certificate,
+                          a.private_key, a.trust, a.user, password, a.application_uri, a.keep,
+                          plant=pc)
+    except ValueError as exc:  # --f200-unit for another class, node names that collide
+        p.error(str(exc))
     return asyncio.run(_serve(srv, a))
 
 
