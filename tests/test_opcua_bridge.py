@@ -3,17 +3,22 @@ real process, the real service on 127.0.0.1.
 
 - The estimates written to the plant's nodes are those the service answers when the same
   samples are posted straight to it (EKF and the shipped meta-filter), with the sample's
-  source timestamp, x_std as 95 % half-widths; F200 served in t/h and scaled by the map.
+  source timestamp, x_std as one standard deviation (what the service answers); F200 served in
+  t/h and scaled by the map.
 - Bad-quality and stale values make counted gaps (per plant, on the status and gaps nodes),
   and nothing is sent for them.
 - A bridge stalled by SIGSTOP sends the ticks it missed late, each once.
+- What an answer becomes: x_std one standard deviation, x_band95 1.96 of them, nothing
+  written for an estimate of another class's length.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import time
+from collections import deque
 
 import numpy as np
 import pytest
@@ -34,7 +39,10 @@ from opcua_helpers import (
 )
 from tolerances import float32_tolerance
 
-from clients.opcua.bridge import HALF_WIDTH_95
+from clients.opcua.bridge import HALF_WIDTH_95, PlantRunner
+from clients.opcua.mapfile import parse
+from clients.opcua.sampling import Sample
+from clients.opcua.service_link import Answer, Pending, ServiceHealth
 
 N_LAYER = 4  # the shipped model's blocks
 
@@ -88,7 +96,7 @@ def test_estimates_equal_posting_the_same_samples(tmp_path, serve, plant, backen
         np.testing.assert_allclose([[w["X2_hat"], w["P2_hat"]] for w in writes],
                                    [r["x_hat"] for r in ref], **tol)
         np.testing.assert_allclose([[w["X2_std"], w["P2_std"]] for w in writes],
-                                   HALF_WIDTH_95 * np.array([r["x_std"] for r in ref]), **tol)
+                                   [r["x_std"] for r in ref], **tol)
         if backend == "meta_filter":
             assert [w["in_support"] for w in writes] == [r["in_support"] for r in ref]
         status = json.loads(writes[-1]["status"])
@@ -122,7 +130,7 @@ def test_over_zenoh_the_estimates_equal_posting_the_same_samples(tmp_path, serve
         np.testing.assert_array_equal([[w["X2_hat"], w["P2_hat"]] for w in writes],
                                       [r["x_hat"] for r in ref])
         np.testing.assert_array_equal([[w["X2_std"], w["P2_std"]] for w in writes],
-                                      HALF_WIDTH_95 * np.array([r["x_std"] for r in ref]))
+                                      [r["x_std"] for r in ref])
         status = json.loads(writes[-1]["status"])
         assert (status["dropped"], status["unanswered"], status["refused"]) == (0, 0, 0)
         assert status["answered"] == ks[-1] + 1
@@ -198,3 +206,26 @@ def test_a_stalled_bridge_sends_missed_ticks_late_once(tmp_path, serve, plant):
     # not the one that arrived during the stall.
     assert sum(abs(w["source_time"] - held) < 5e-4 for w in writes) >= 7
     assert s["samples"] == s["answered"] == ks[-1] + 1 == session_k(svc.url, "opcua-ekf-0") + 1
+
+
+def test_an_answer_is_written_as_one_standard_deviation_and_a_band(tmp_path):
+    """No server needed: the runner's queue of writes is what goes to the plant's nodes."""
+    nodes = lambda end: [f"ns=2;s=Q.h{j}{end}" for j in (1, 2, 3, 4)]  # noqa: E731
+    cfg = parse({"bridge": {"server": "opc.tcp://127.0.0.1:4840"},
+                 "plant": [{"session": "qt", "plant": "quadruple_tank",
+                            "u": ["ns=2;s=Q.v1", "ns=2;s=Q.v2"],
+                            "y": ["ns=2;s=Q.y1", "ns=2;s=Q.y2"], "x_hat": nodes("_hat"),
+                            "x_std": nodes("_std"), "x_band95": nodes("_band95"),
+                            "k": "ns=2;s=Q.k"}]}, tmp_path / "map.toml")
+    runner = PlantRunner(cfg.plants[0], None, cfg, None, deque(), ServiceHealth())
+    pending = Pending(0, 0.0, Sample((3.0, 3.0), (6.1, 6.4), 1000.0))
+    x_hat, x_std = [12.0, 12.5, 1.6, 1.4], [0.08, 0.09, 0.2, 0.25]
+    asyncio.run(runner.on_answers([Answer(pending, 0, x_hat, x_std, None),
+                                   Answer(pending, 1, x_hat[:2], x_std[:2], None)]))
+    assert len(runner._writes) == 1  # the estimate of 2 states (another class's) is not
+    items, source_time, _ = runner._writes[0]
+    assert source_time == 1000.0
+    band = [HALF_WIDTH_95 * s for s in x_std]
+    assert items == [*zip(nodes("_hat"), x_hat, strict=True),
+                     *zip(nodes("_std"), x_std, strict=True),
+                     *zip(nodes("_band95"), band, strict=True), ("ns=2;s=Q.k", 0)]

@@ -7,9 +7,12 @@ map's ``service`` is a Zenoh endpoint). Its own clock ticks every ``period_s``, 
 whole multiples of the period in Unix time; at each tick every plant's latest Good, fresh
 values become one sample (:mod:`clients.opcua.sampling`), or a counted gap. A tick the process
 missed (it was stalled) is taken late, in order, with the values known at its time, and never
-twice. Each answer is written to the plant's mapped nodes with the sample's source timestamp:
-``x_hat``, ``x_std`` as 95 % half-widths (1.96 standard deviations, the class's units),
-``in_support``, ``k``, and the plant's counters as JSON on ``status`` and ``gaps``.
+twice. Each plant's session is of the plant's class (the map's ``plant``): its samples have the
+class's inputs and outputs, its estimates one value per state. Each answer is written to the
+plant's mapped nodes with the sample's source timestamp: ``x_hat``, ``x_std`` (one standard
+deviation, as the service answers it, the class's units), ``x_band95`` where mapped (95 %
+half-widths, 1.96 standard deviations), ``in_support``, ``k``, and the plant's counters as
+JSON on ``status`` and ``gaps``.
 
 The process never stops for a plant or a service that goes away: it reconnects (backoff) and
 buffers (bounded, counted). It stops on SIGINT or SIGTERM, after sending what it can within
@@ -44,7 +47,7 @@ from clients.opcua.zenoh_link import ZenohPlantSession, ZenohService
 
 log = logging.getLogger("evap.opcua")
 
-HALF_WIDTH_95 = 1.959963984540054  # the normal distribution's 97.5 % quantile
+HALF_WIDTH_95 = 1.959963984540054  # the normal distribution's 97.5 % quantile (x_band95)
 LATENCY_KEEP = 200_000  # (tick time, tick-to-written latency) pairs kept for the statistics
 PLANTS_PER_POOL = 8  # plants sharing one HTTP connection pool
 
@@ -74,6 +77,7 @@ class PlantRunner:
         self.last_gap: sampling.Gap | None = None
         self._writes: deque[tuple[list, float | None, float | None]] = deque()
         self._wake = asyncio.Event()
+        self._said_length = False
 
     def tick(self, n: int, t_mono: float, t_wall: float, late: bool) -> None:
         c = self.counters
@@ -98,16 +102,33 @@ class PlantRunner:
 
     async def on_answers(self, answers: list[Answer]) -> None:
         for a in answers:
+            if len(a.x_hat) != len(self.plant.x_hat):
+                self._wrong_length(a)
+                continue
             items: list[tuple[str, object]] = list(zip(self.plant.x_hat, a.x_hat, strict=True))
-            if self.plant.x_std and a.x_std:
-                items += [(n, HALF_WIDTH_95 * s) for n, s in zip(self.plant.x_std, a.x_std,
-                                                                  strict=True)]
+            if a.x_std and len(a.x_std) == len(a.x_hat):  # one standard deviation each
+                if self.plant.x_std:
+                    items += list(zip(self.plant.x_std, a.x_std, strict=True))
+                if self.plant.x_band95:
+                    items += [(n, HALF_WIDTH_95 * s)
+                              for n, s in zip(self.plant.x_band95, a.x_std, strict=True)]
             if self.plant.in_support and a.in_support is not None:
                 items.append((self.plant.in_support, bool(a.in_support)))
             if self.plant.k:
                 items.append((self.plant.k, a.k))
             self._queue(items + self._status_items("ok"), a.pending.sample.source_time,
                         a.pending.t_tick)
+
+    def _wrong_length(self, a: Answer) -> None:
+        """An estimate of another class's length (a session of another class): not written."""
+        if not self._said_length:
+            self._said_length = True
+            cls = self.plant.plant_class
+            log.error("plant %s: the service answered %d state(s), the map's plant class %s "
+                      "has %d (%s): the session at the service is of another class; delete "
+                      "it there (it is created again with the map's class), or map another "
+                      "session", self.plant.session, len(a.x_hat), cls.name, cls.nx,
+                      ", ".join(cls.state_names))
 
     def _status_items(self, state: str) -> list[tuple[str, object]]:
         items: list[tuple[str, object]] = []
@@ -332,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.check:
         print(json.dumps({"servers": cfg.servers(), "period_s": cfg.period_s,
                           "service": cfg.service, "security": cfg.security.policy,
-                          "plants": [p.session for p in cfg.plants]}, indent=2))
+                          "plants": [{"session": p.session, "plant": p.plant}
+                                     for p in cfg.plants]}, indent=2))
         return 0
     log.info("bridging %d plant(s) on %s to %s every %g s", len(cfg.plants),
              ", ".join(cfg.servers()), cfg.service, cfg.period_s)

@@ -9,7 +9,9 @@ session shows it applied. When a request's outcome is unknown (the connection br
 request went out, or a 5xx), the session's ``k`` is read back before anything is resent: the
 samples it counts as applied are not sent again. The session is kept: created at start (or
 adopted, when it exists), created again with the same id if the service lost it (it restarted
-without its state), so sampling goes on; an estimate whose answer was lost is counted.
+without its state), so sampling goes on; an estimate whose answer was lost is counted. It is
+created with the plant's class (``"plant"`` in ``POST /sessions``); a session that exists with
+another class is not adopted (its samples would be refused): the log says to delete it.
 
 Imports httpx and the bridge's own sampling and map types; nothing of the service.
 """
@@ -28,6 +30,7 @@ import httpx
 
 from clients.opcua.mapfile import BridgeConfig, PlantMap
 from clients.opcua.sampling import Sample
+from plants import registry
 
 log = logging.getLogger("evap.opcua.service")
 
@@ -237,7 +240,7 @@ class PlantSession(Outbox):
         await self._create(adopt=True)
 
     async def _create(self, adopt: bool = False) -> None:
-        body = {"session_id": self.sid}
+        body = {"session_id": self.sid, **class_fields(self.plant)}
         if self.plant.backend:
             body["backend"] = self.plant.backend
         if self.plant.params:
@@ -256,6 +259,12 @@ class PlantSession(Outbox):
             info = await self._info() or await self._find_own()
             if info is None:
                 raise _UnreachableError("the session exists and vanished at once; retrying")
+            have = _plant_of(info)
+            if have is not None and have != self.plant.plant:
+                raise _UnreachableError(
+                    f"session {self.remote_id} exists at the service with plant class "
+                    f"{have}, not {self.plant.plant} as mapped: delete it there "
+                    f"(DELETE /sessions/{self.remote_id}) or map another session")
             if adopt and self.plant.backend and info.get("backend") != self.plant.backend:
                 log.warning("plant %s: the session exists with backend %s, not %s as mapped: "
                             "kept (delete it at the service to start over)", self.sid,
@@ -349,6 +358,20 @@ class PlantSession(Outbox):
         self.reachable, self.last_error = False, why
         await asyncio.sleep(self._delay)
         self._delay = min(2 * self._delay, self.cfg.reconnect_max_s)
+
+
+def class_fields(plant: PlantMap) -> dict:
+    """``{"plant": <the class's name>}`` for a plant of a class other than the service's
+    default (the evaporator); nothing for the default, so that a service from before plant
+    classes (which refuses the key) still takes the evaporator's sessions."""
+    return {} if plant.plant == registry.DEFAULT else {"plant": plant.plant}
+
+
+def _plant_of(info: dict) -> str | None:
+    """The class of a session as the service describes it (its name, or an object with one);
+    None from a service that does not say."""
+    v = info.get("plant")
+    return v.get("name") if isinstance(v, dict) else v
 
 
 def answer_from(p: Pending, e: dict) -> Answer:

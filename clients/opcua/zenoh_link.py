@@ -48,6 +48,7 @@ from clients.opcua.service_link import (
     ServiceHealth,
     SessionCounters,
     answer_from,
+    class_fields,
 )
 from service.zenoh.config import client_config, from_file
 
@@ -174,6 +175,7 @@ class ZenohPlantSession(Outbox):
         n = min(len(self.outbox), self.cfg.max_batch)
         batch = [self.outbox.popleft() for _ in range(n)]
         body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
+        body[0].update(class_fields(self.plant))  # a session the service creates: its class
         payload = json.dumps(body[0] if n == 1 else {"samples": body}, allow_nan=False)
         now = time.monotonic()
         self._waiting.extend((p, now) for p in batch)
