@@ -285,8 +285,9 @@ def quiesce(plant: ThreadedPlant, plants: tuple[int, ...] = (0,), timeout: float
     counters are final."""
     from asyncua import ua
 
+    measured = plant.srv.cls.output_names[0]  # the evaporator's P2
     for i in plants:
-        plant.set_status(i, "P2", ua.StatusCodes.BadNoCommunication)
+        plant.set_status(i, measured, ua.StatusCodes.BadNoCommunication)
     plant.advance()
 
     def quiet(i):

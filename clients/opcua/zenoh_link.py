@@ -19,7 +19,9 @@ What Zenoh changes, and how the link keeps "never twice":
   ``unanswered`` and forgotten, as the REST link counts a lost answer.
 - The service creates a session on its first sample, with its own default backend and no
   parameters: a map's ``params`` need the REST service (refused by the map), and a
-  ``backend`` other than the one the estimates carry is warned about once.
+  ``backend`` other than the one the estimates carry is warned about once. A plant of a class
+  other than the evaporator names it (``"plant"``) in every message, so that the session the
+  service creates, also again after it lost it, is of that class.
 - A refusal comes on ``evap/<session>/error`` (``invalid_input`` and the like): the oldest
   waiting sample is counted ``refused``, never resent. ``restored`` (the service restarted
   from an older snapshot) is counted ``rewound`` by the ``k`` it names.
@@ -175,8 +177,9 @@ class ZenohPlantSession(Outbox):
         n = min(len(self.outbox), self.cfg.max_batch)
         batch = [self.outbox.popleft() for _ in range(n)]
         body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
-        body[0].update(class_fields(self.plant))  # a session the service creates: its class
-        payload = json.dumps(body[0] if n == 1 else {"samples": body}, allow_nan=False)
+        message = body[0] if n == 1 else {"samples": body}
+        message.update(class_fields(self.plant))  # a session the service creates: its class
+        payload = json.dumps(message, allow_nan=False)
         now = time.monotonic()
         self._waiting.extend((p, now) for p in batch)
         # Blocking congestion control may wait on a slow link: not on the event loop.
