@@ -119,7 +119,7 @@ def test_over_zenoh_the_estimates_equal_posting_the_same_samples(tmp_path, serve
         quiesce(plant, (0, 1))
     finally:
         assert bridge.stop() == 0, bridge.log()
-    assert "over Zenoh" not in bridge.log()  # no warning: the backend is the mapped one
+    assert "as mapped" not in bridge.log()  # no warning: the backend is the mapped one
     for i in range(2):
         writes = plant.estimates(i)
         ks = [w["k"] for w in writes]

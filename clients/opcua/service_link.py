@@ -30,7 +30,6 @@ import httpx
 
 from clients.opcua.mapfile import BridgeConfig, PlantMap
 from clients.opcua.sampling import Sample
-from plants import registry
 
 log = logging.getLogger("evap.opcua.service")
 
@@ -259,7 +258,7 @@ class PlantSession(Outbox):
             info = await self._info() or await self._find_own()
             if info is None:
                 raise _UnreachableError("the session exists and vanished at once; retrying")
-            have = _plant_of(info)
+            have = info.get("plant")  # None from a service before plant classes
             if have is not None and have != self.plant.plant:
                 raise _UnreachableError(
                     f"session {self.remote_id} exists at the service with plant class "
@@ -361,17 +360,9 @@ class PlantSession(Outbox):
 
 
 def class_fields(plant: PlantMap) -> dict:
-    """``{"plant": <the class's name>}`` for a plant of a class other than the service's
-    default (the evaporator); nothing for the default, so that a service from before plant
-    classes (which refuses the key) still takes the evaporator's sessions."""
-    return {} if plant.plant == registry.DEFAULT else {"plant": plant.plant}
-
-
-def _plant_of(info: dict) -> str | None:
-    """The class of a session as the service describes it (its name, or an object with one);
-    None from a service that does not say."""
-    v = info.get("plant")
-    return v.get("name") if isinstance(v, dict) else v
+    """``{"plant": <the class's name>}``, always: the session is of the map's class whatever
+    the service's default (``EVAP_DEFAULT_PLANT``)."""
+    return {"plant": plant.plant}
 
 
 def answer_from(p: Pending, e: dict) -> Answer:

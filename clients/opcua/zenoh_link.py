@@ -17,11 +17,13 @@ What Zenoh changes, and how the link keeps "never twice":
   session's). A sample is never published twice: one whose estimate does not come within
   ``request_timeout_s`` (the service went away after taking it, or dropped it) is counted
   ``unanswered`` and forgotten, as the REST link counts a lost answer.
-- The service creates a session on its first sample, with its own default backend and no
-  parameters: a map's ``params`` need the REST service (refused by the map), and a
-  ``backend`` other than the one the estimates carry is warned about once. A plant of a class
-  other than the evaporator names it (``"plant"``) in every message, so that the session the
-  service creates, also again after it lost it, is of that class.
+- The service creates a session on its first sample, of the class and backend that sample
+  names and with no parameters: every message names the plant's class (``"plant"``: the
+  session the service creates, also again after it lost it, is of that class; a session of
+  another class refuses it), the first message the bridge publishes for a plant its mapped
+  ``backend`` (a session that exists with another backend refuses that one message, counted
+  ``refused``, and keeps its backend: warned about once). A map's ``params`` need the REST
+  service (refused by the map).
 - A refusal comes on ``evap/<session>/error`` (``invalid_input`` and the like): the oldest
   waiting sample is counted ``refused``, never resent. ``restored`` (the service restarted
   from an older snapshot) is counted ``rewound`` by the ``k`` it names.
@@ -117,6 +119,7 @@ class ZenohPlantSession(Outbox):
         self._wake = asyncio.Event()
         self._waiting: deque[tuple[Pending, float]] = deque()  # published, sent at (monotonic)
         self._backend_checked = False
+        self._backend_named = False
         self._pub = None
         self._subs: list = []
 
@@ -179,6 +182,9 @@ class ZenohPlantSession(Outbox):
         body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
         message = body[0] if n == 1 else {"samples": body}
         message.update(class_fields(self.plant))  # a session the service creates: its class
+        if self.plant.backend and not self._backend_named:  # and, once, its backend
+            message["backend"] = self.plant.backend
+            self._backend_named = True
         payload = json.dumps(message, allow_nan=False)
         now = time.monotonic()
         self._waiting.extend((p, now) for p in batch)
@@ -268,10 +274,10 @@ class ZenohPlantSession(Outbox):
             return
         self._backend_checked = True
         if self.plant.backend and backend and backend != self.plant.backend:
-            log.warning("plant %s: the session runs %s, not %s as mapped: over Zenoh the "
-                        "service creates a session with its default backend "
-                        "(EVAP_DEFAULT_BACKEND); create it over REST first to choose",
-                        self.sid, backend, self.plant.backend)
+            log.warning("plant %s: the session runs %s, not %s as mapped: it existed before "
+                        "the bridge named the backend; delete it at the service to start "
+                        "over with %s", self.sid, backend, self.plant.backend,
+                        self.plant.backend)
 
 
 def _log_failure(task: asyncio.Task) -> None:
