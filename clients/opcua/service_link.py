@@ -9,7 +9,9 @@ session shows it applied. When a request's outcome is unknown (the connection br
 request went out, or a 5xx), the session's ``k`` is read back before anything is resent: the
 samples it counts as applied are not sent again. The session is kept: created at start (or
 adopted, when it exists), created again with the same id if the service lost it (it restarted
-without its state), so sampling goes on; an estimate whose answer was lost is counted.
+without its state), so sampling goes on; an estimate whose answer was lost is counted. It is
+created with the plant's class (``"plant"`` in ``POST /sessions``); a session that exists with
+another class is not adopted (its samples would be refused): the log says to delete it.
 
 Imports httpx and the bridge's own sampling and map types; nothing of the service.
 """
@@ -237,7 +239,7 @@ class PlantSession(Outbox):
         await self._create(adopt=True)
 
     async def _create(self, adopt: bool = False) -> None:
-        body = {"session_id": self.sid}
+        body = {"session_id": self.sid, **class_fields(self.plant)}
         if self.plant.backend:
             body["backend"] = self.plant.backend
         if self.plant.params:
@@ -256,6 +258,12 @@ class PlantSession(Outbox):
             info = await self._info() or await self._find_own()
             if info is None:
                 raise _UnreachableError("the session exists and vanished at once; retrying")
+            have = info.get("plant")  # None from a service before plant classes
+            if have is not None and have != self.plant.plant:
+                raise _UnreachableError(
+                    f"session {self.remote_id} exists at the service with plant class "
+                    f"{have}, not {self.plant.plant} as mapped: delete it there "
+                    f"(DELETE /sessions/{self.remote_id}) or map another session")
             if adopt and self.plant.backend and info.get("backend") != self.plant.backend:
                 log.warning("plant %s: the session exists with backend %s, not %s as mapped: "
                             "kept (delete it at the service to start over)", self.sid,
@@ -349,6 +357,12 @@ class PlantSession(Outbox):
         self.reachable, self.last_error = False, why
         await asyncio.sleep(self._delay)
         self._delay = min(2 * self._delay, self.cfg.reconnect_max_s)
+
+
+def class_fields(plant: PlantMap) -> dict:
+    """``{"plant": <the class's name>}``, always: the session is of the map's class whatever
+    the service's default (``EVAP_DEFAULT_PLANT``)."""
+    return {"plant": plant.plant}
 
 
 def answer_from(p: Pending, e: dict) -> Answer:
