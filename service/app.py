@@ -28,6 +28,7 @@ from fastapi import FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
+import service.logs as logs
 from service.access import Access, KeysFileError
 from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
@@ -45,7 +46,7 @@ from service.http.routes import admin, dashboard, events, health, plants, sessio
 from service.http.routes.deps import ReaderDep
 from service.http.sse import EventHub
 from service.lifecycle import Lifecycle
-from service.settings import Settings, otel_from_env
+from service.settings import Settings, log_from_env, otel_from_env
 from service.state import StateFileError, open_store
 from service.state.snapshotter import Snapshotter
 from service.zenoh.access import UsersFileError, read_users
@@ -116,6 +117,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         s = settings or Settings()
+        logs.configure(s.log_level, s.log_format)
         loop = asyncio.get_running_loop()
         try:
             access = Access.from_settings(s)
@@ -193,6 +195,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # profile under HTTP load (idle machine; a wrk A/B after it was within the noise).
     otel = settings.otel if settings is not None else otel_from_env()
     telemetry = None if otel else {"tracing": False, "metrics": False, "logs": False}
+    logs.configure(*((settings.log_level, settings.log_format) if settings is not None
+                     else log_from_env()))
     # The documentation routes are the app's own (below), so that they need a key too.
     app = FastAPI(title="evap-metafilter", lifespan=lifespan, telemetry=telemetry,
                   docs_url=None, redoc_url=None, openapi_url=None,

@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
 from service.cluster.zenoh_router import run
+from service.logs import TEXT_FORMAT, JsonFormatter
 from service.zenoh.config import RouterError, router_config
 
 DESCRIPTION = """\
@@ -48,13 +50,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="allow endpoints beyond loopback (refused otherwise); give such a "
                    "router users, access control and TLS in --config")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--log-format", default=os.environ.get("EVAP_LOG_FORMAT", "text").lower(),
+                   choices=["text", "json"],
+                   help="json: one object a line, as the service's EVAP_LOG_FORMAT=json "
+                   "(default: $EVAP_LOG_FORMAT, else text)")
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter() if args.log_format == "json"
+                         else logging.Formatter(TEXT_FORMAT))
+    logging.basicConfig(level=args.log_level.upper(), handlers=[handler])
     listen = [e.strip() for e in args.listen.split(",") if e.strip()]
     try:
         run(router_config(listen, args.config, allow_remote=args.allow_remote), listen)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import Field, TypeAdapter, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -29,6 +29,22 @@ def otel_from_env() -> bool:
     the other settings are read (in its lifespan)."""
     raw = os.environ.get("EVAP_OTEL")
     return False if raw is None else TypeAdapter(bool).validate_python(raw)
+
+
+def log_from_env() -> tuple[str, str]:
+    """``EVAP_LOG_LEVEL`` and ``EVAP_LOG_FORMAT`` read alone, as the fields parse them: the
+    service's log lines are set up when the app is built, before uvicorn's first line."""
+    out = []
+    for name in ("log_level", "log_format"):
+        field, raw = Settings.model_fields[name], os.environ.get(f"EVAP_{name.upper()}")
+        if raw is None:
+            out.append(field.default)
+        elif raw.lower() in get_args(field.annotation):
+            out.append(raw.lower())
+        else:
+            raise ValueError(f"EVAP_{name.upper()}={raw!r}: set it to one of "
+                             f"{', '.join(get_args(field.annotation))}")
+    return out[0], out[1]
 
 
 def split_endpoints(value: str) -> list[str]:
@@ -138,7 +154,15 @@ class Settings(BaseSettings):
         "aside (renamed) and the service starts without its sessions; unset, such a file stops "
         "the start")
 
-    @field_validator("zenoh_mode", "kv_cache", mode="before")
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = Field(
+        "info", description="the service's own log lines (the evap.* loggers) at this level "
+        "and above, on stderr; a --log-config that configures the root or evap logger decides "
+        "instead")
+    log_format: Literal["text", "json"] = Field(
+        "text", description="text: 'time LEVEL logger: message' lines; json: one object a line "
+        "(time, level, logger, message), uvicorn's own default lines too, for log shippers")
+
+    @field_validator("zenoh_mode", "kv_cache", "log_level", "log_format", mode="before")
     @classmethod
     def _lower(cls, v: object) -> object:
         return v.lower() if isinstance(v, str) else v

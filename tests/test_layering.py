@@ -25,6 +25,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "training": {"plants", "filters"},
     "service": set(),  # the package itself, empty
     "service.settings": set(),
+    "service.logs": set(),  # logging of the evap.* loggers, the standard library only
     "service.core": {"plants", "filters", "service.settings"},
     "service.access": {"service.core"},
     "service.wire": {"filters", "service.core", "service.settings"},
@@ -39,7 +40,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     # the composition root and the two commands of SPEC 7 and 9
     "service.app": {"service.*"},
     "service.keys": {"service.access"},
-    "service.router": {"service.cluster", "service.zenoh"},
+    "service.router": {"service.cluster", "service.zenoh", "service.logs"},
     # the clients reach the service over its transports; Zenoh configs are built in one place
     "clients": {"plants", "filters", "training", "service.zenoh", "service.settings"},
     "benchmarks": {"plants", "filters", "training", "clients", "service.*"},
