@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import copy
 import logging
+import os
 import time
 from collections.abc import AsyncIterator
 
@@ -29,6 +30,7 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
 import service.logs as logs
+from service import __version__
 from service.access import Access, KeysFileError
 from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
@@ -118,6 +120,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         s = settings or Settings()
         logs.configure(s.log_level, s.log_format)
+        log.info("evap-metafilter %s starting (pid %d)", __version__, os.getpid())
         loop = asyncio.get_running_loop()
         try:
             access = Access.from_settings(s)
@@ -198,7 +201,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     logs.configure(*((settings.log_level, settings.log_format) if settings is not None
                      else log_from_env()))
     # The documentation routes are the app's own (below), so that they need a key too.
-    app = FastAPI(title="evap-metafilter", lifespan=lifespan, telemetry=telemetry,
+    app = FastAPI(title="evap-metafilter", version=__version__, lifespan=lifespan,
+                  telemetry=telemetry,
                   docs_url=None, redoc_url=None, openapi_url=None,
                   description="In-context state estimation for classes of plants (GET /plants): "
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")

@@ -23,7 +23,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "plants.__main__": {"plants", "filters", "training"},
     "filters": {"plants"},
     "training": {"plants", "filters"},
-    "service": set(),  # the package itself, empty
+    "service": set(),  # the package itself: its version only
     "service.settings": set(),
     "service.logs": set(),  # logging of the evap.* loggers, the standard library only
     "service.core": {"plants", "filters", "service.settings"},
@@ -38,7 +38,7 @@ MAY_IMPORT: dict[str, set[str]] = {
                         "service.state", "service.http", "service.zenoh"},
     "service.lifecycle": {"service.core", "service.settings", "service.zenoh"},
     # the composition root and the two commands of SPEC 7 and 9
-    "service.app": {"service.*"},
+    "service.app": {"service", "service.*"},
     "service.keys": {"service.access"},
     "service.router": {"service.cluster", "service.zenoh", "service.logs"},
     # the clients reach the service over its transports; Zenoh configs are built in one place
