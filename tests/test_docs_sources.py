@@ -24,3 +24,89 @@ def test_the_openapi_document_reports_the_version():
     from service.app import create_app
 
     assert create_app().openapi()["info"]["version"] == service.__version__
+
+
+def _table(page: str, heading: str) -> list[list[str]]:
+    """The rows (cells, stripped) of the first table under ``heading`` in docs/``page``."""
+    text = (ROOT / "docs" / page).read_text()
+    start = text.index(f"\n{heading}\n")
+    end = text.find("\n## ", start + 1)
+    rows = []
+    for line in text[start:end if end > 0 else None].splitlines():
+        if line.startswith("|") and not re.match(r"^\|[-| ]+\|$", line):
+            rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return rows[1:]  # without the header
+
+
+def _ticked(cell: str) -> list[str]:
+    return re.findall(r"`([^`]+)`", cell)
+
+
+# Environment variables the service reads that are not Settings fields, and who reads them.
+NOT_SETTINGS = {"EVAP_JIT_CACHE": "filters/casadi_model.py (the EKFs' compiled steps)"}
+
+
+def test_every_setting_has_its_row_and_every_row_is_a_setting():
+    from service.settings import Settings
+
+    table = _table("service.md", "## Settings (environment variables)")
+    rows = {_ticked(r[0])[0]: r for r in table}
+    fields = {f"EVAP_{name.upper()}": f for name, f in Settings.model_fields.items()}
+    missing = sorted(fields.keys() - rows.keys())
+    assert not missing, f"settings without their row in docs/service.md: {missing}"
+    extra = sorted(rows.keys() - fields.keys() - NOT_SETTINGS.keys())
+    assert not extra, f"rows of docs/service.md that are no setting: {extra} (or name them in " \
+        "NOT_SETTINGS, saying who reads them)"
+    for var, f in fields.items():  # a plain default is the one the row gives
+        d, cell = f.default, _ticked(rows[var][1])
+        if isinstance(d, bool):
+            assert cell[:1] == ["on" if d else "off"], (var, d, rows[var][1])
+        elif isinstance(d, int | float):
+            assert cell and float(cell[0]) == d, (var, d, rows[var][1])
+        elif isinstance(d, str) and d:
+            assert cell[:1] == [d], (var, d, rows[var][1])
+
+
+def test_every_metric_family_is_documented_with_its_type_and_labels():
+    from prometheus_client.metrics import MetricWrapperBase
+
+    from service.core.metrics import Metrics
+
+    exposed = {}
+    for metric in vars(Metrics()).values():
+        if isinstance(metric, MetricWrapperBase):
+            suffix = "_total" if metric._type == "counter" else ""
+            exposed[metric._name + suffix] = (metric._type, set(metric._labelnames))
+    rows = {_ticked(r[0])[0]: (r[1], set(_ticked(r[2])))
+            for r in _table("service.md", "## Metrics (`/metrics`)")}
+    assert exposed.keys() - rows.keys() == set(), "metrics without their row in docs/service.md"
+    assert rows.keys() - exposed.keys() == set(), "rows of docs/service.md no metric has"
+    assert {k: rows[k] for k in exposed} == exposed
+
+
+def _error_classes() -> list[type]:
+    """Every EvapError subclass anywhere under service/ (each module imported)."""
+    import importlib
+    import pkgutil
+
+    from service.core.errors import EvapError
+
+    for mod in pkgutil.walk_packages(service.__path__, "service."):
+        importlib.import_module(mod.name)
+    found, todo = [], [EvapError]
+    while todo:
+        cls = todo.pop()
+        found.append(cls)
+        todo.extend(cls.__subclasses__())
+    return found
+
+
+def test_every_error_kind_is_in_the_errors_table_with_its_status():
+    rows = _table("service.md", "## Errors")
+    statuses = {kind: r[0] for r in rows for kind in _ticked(r[1])}
+    classes = _error_classes()
+    assert len(classes) > 20  # the walk found the modules' classes, not the base alone
+    missing = sorted({c.kind for c in classes} - statuses.keys())
+    assert not missing, f"error kinds without their row in docs/service.md's Errors: {missing}"
+    for c in classes:
+        assert str(c.status) in statuses[c.kind].split(", "), (c.__name__, c.status, c.kind)
