@@ -15,8 +15,7 @@ import httpx
 import numpy as np
 import pytest
 import redis
-
-from tests.conftest import ROOT, experiments, free_port, start_server, wait_for
+from conftest import ROOT, experiments, free_port, start_server, wait_for
 
 REDIS = shutil.which("redis-server") or "/usr/bin/redis-server"
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from test_docs_sources import NOT_SETTINGS
+from test_image import IMAGE
 
 from service.settings import Settings
-from tests.test_docs_sources import NOT_SETTINGS
-from tests.test_image import IMAGE
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 HAPROXY_VARS = set(re.findall(r"presetenv (EVAP_\w+)", (DEPLOY / "haproxy.cfg").read_text()))

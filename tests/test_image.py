@@ -25,8 +25,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-
-from tests.conftest import free_port, wait_for
+from conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 USER = "nobody"  # a system user with nothing of its own: no home, no writable files

@@ -9,8 +9,7 @@ import re
 import signal
 
 import httpx
-
-from tests.conftest import start_server, wait_for
+from conftest import start_server, wait_for
 
 TEXT_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO|WARNING|ERROR|CRITICAL) "
                        r"(evap(\.\w+)*): (.+)$")
