@@ -6,9 +6,8 @@
 Why fresh processes each round. On the 2-core development machine one service process runs
 steadily faster or slower than another started with the same settings, by up to 20 % over
 a whole run (the threads' placement and the GIL's hand-offs between the event loop and the
-worker settle differently in each process): session 11 measured 0.88-0.91 with one pair of
-processes, and two *identical* services, legs alternated, gave 1.19 (an A/A run). A pair
-kept for the whole run measures that pair, not the keys. So each round starts a fresh pair,
+worker settle differently in each process). A pair kept for the whole run measures that
+pair, not the keys. So each round starts a fresh pair,
 the service without keys and the one with a keys file (the same settings otherwise, Zenoh on
 in both; the first to start alternates), runs one wrk leg on each (the first to run
 alternates), and stops both. A round gives one ratio; the result is the **median of the
