@@ -1,12 +1,16 @@
 """What the documentation lists is what the code has, from one source: the version, the
 settings, the metric families and the error kinds. A test here fails when one is added to the
-code without its line in the docs (or the docs keep a line the code lost)."""
+code without its line in the docs (or the docs keep a line the code lost). And the pages are
+the product's own: every link stays in the repository and finds its heading, and no page
+cites how the work was done instead of what the product does."""
 
 from __future__ import annotations
 
 import re
 import tomllib
 from pathlib import Path
+
+import pytest
 
 import service
 
@@ -110,3 +114,41 @@ def test_every_error_kind_is_in_the_errors_table_with_its_status():
     assert not missing, f"error kinds without their row in docs/service.md's Errors: {missing}"
     for c in classes:
         assert str(c.status) in statuses[c.kind].split(", "), (c.__name__, c.status, c.kind)
+
+
+PAGES = sorted([ROOT / "README.md", ROOT / "CHANGELOG.md", *(ROOT / "docs").glob("*.md")])
+# Pages whose owners have still to replace their "SPEC n" citations by links into
+# docs/contract.md: drop a page from here when it does.
+CITING_SPEC = {"docs/plants.md"}
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation out, spaces to '-'."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_link_stays_in_the_repository_and_finds_its_heading(page):
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)  # code blocks hold no links
+    bad = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        path, _, anchor = target.partition("#")
+        dest = (page.parent / path).resolve() if path else page
+        if re.match(r"[a-z]+:", path) or not dest.is_relative_to(ROOT) or not dest.exists():
+            bad.append(target)
+        elif anchor and dest.suffix == ".md":
+            headings = re.findall(r"^#+ (.+)$", dest.read_text(), re.M)
+            if anchor not in {_slug(h) for h in headings}:
+                bad.append(target)
+    assert not bad, f"links of {page.name} that leave the repository or find nothing: {bad}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_docs_say_what_the_product_does_not_how_it_was_made(page):
+    text = page.read_text()
+    hits = re.findall(r"(?i).{0,30}(?:session [0-9]+|issue [0-9]+|\bagents?\b|the lend|scratch)"
+                      r".{0,30}", text)
+    assert not hits, hits
+    if str(page.relative_to(ROOT)) not in CITING_SPEC:
+        cites = re.findall(r".{0,30}\bSPEC\b.{0,30}", text)
+        assert not cites, f"link docs/contract.md (or the page that says it) instead: {cites}"
