@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import copy
 import logging
+import os
 import time
 from collections.abc import AsyncIterator
 
@@ -28,6 +29,8 @@ from fastapi import FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
+import service.logs as logs
+from service import __version__
 from service.access import Access, KeysFileError
 from service.cluster.forwarding import Forwarding
 from service.cluster.membership import ClusterError
@@ -45,7 +48,7 @@ from service.http.routes import admin, dashboard, events, health, plants, sessio
 from service.http.routes.deps import ReaderDep
 from service.http.sse import EventHub
 from service.lifecycle import Lifecycle
-from service.settings import Settings, otel_from_env
+from service.settings import Settings, log_from_env, otel_from_env
 from service.state import StateFileError, open_store
 from service.state.snapshotter import Snapshotter
 from service.zenoh.access import UsersFileError, read_users
@@ -116,6 +119,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         s = settings or Settings()
+        logs.configure(s.log_level, s.log_format)
+        log.info("evap-metafilter %s starting (pid %d)", __version__, os.getpid())
         loop = asyncio.get_running_loop()
         try:
             access = Access.from_settings(s)
@@ -193,8 +198,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # profile under HTTP load (idle machine; a wrk A/B after it was within the noise).
     otel = settings.otel if settings is not None else otel_from_env()
     telemetry = None if otel else {"tracing": False, "metrics": False, "logs": False}
+    logs.configure(*((settings.log_level, settings.log_format) if settings is not None
+                     else log_from_env()))
     # The documentation routes are the app's own (below), so that they need a key too.
-    app = FastAPI(title="evap-metafilter", lifespan=lifespan, telemetry=telemetry,
+    app = FastAPI(title="evap-metafilter", version=__version__, lifespan=lifespan,
+                  telemetry=telemetry,
                   docs_url=None, redoc_url=None, openapi_url=None,
                   description="In-context state estimation for classes of plants (GET /plants): "
                               "stream (u, y) samples, read x_hat[k|k] over HTTP or Zenoh.")
