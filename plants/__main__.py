@@ -103,7 +103,7 @@ def check(spec: str, n: int = 40, seed: int = 0) -> tuple[bool, list[str]]:
                              class_prior(pc, inputs="prbs"))
         rate = d["n_rejected"] / (n + d["n_rejected"])
         fine = rate <= MAX_REJECTED
-        msg = f"rejection rate (SPEC 1.6, PRBS, {n} instances of {pc.T}): {rate:.1%}"
+        msg = f"rejection rate (physical range, PRBS, {n} instances of {pc.T}): {rate:.1%}"
     except Exception as e:
         d, fine, msg = None, False, f"simulation fails: {type(e).__name__}: {e}"
     ok &= fine

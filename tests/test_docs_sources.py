@@ -119,7 +119,7 @@ def test_every_error_kind_is_in_the_errors_table_with_its_status():
 PAGES = sorted([ROOT / "README.md", ROOT / "CHANGELOG.md", *(ROOT / "docs").glob("*.md")])
 # Pages whose owners have still to replace their "SPEC n" citations by links into
 # docs/contract.md: drop a page from here when it does.
-CITING_SPEC = {"docs/plants.md"}
+CITING_SPEC: set[str] = set()
 
 
 def _slug(heading: str) -> str:
