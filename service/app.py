@@ -40,7 +40,7 @@ from service.core.backends import Backends
 from service.core.metrics import Metrics
 from service.core.plants import served_plants
 from service.core.sessions import SessionStore
-from service.core.swap import ModelRejectedError
+from service.core.swap import ModelRejectedError, ModelUnchangedError
 from service.http.errors import install_handlers
 from service.http.fastpath import SamplesFastPath
 from service.http.limits import BodyLimit
@@ -83,8 +83,12 @@ async def _open_state(s: Settings, store: SessionStore, metrics: Metrics):
     except StateFileError as exc:
         log.error("%s", exc)
         raise
-    log.info("state %s: %d sessions to restore (%s)", state.description, len(opened.records),
-             "clean stop" if opened.clean else "the last process did not stop cleanly")
+    if not opened.records:  # a new file, or one without sessions: nothing to say of a stop
+        log.info("state %s: no sessions stored", state.description)
+    else:
+        log.info("state %s: %d sessions to restore (%s)", state.description,
+                 len(opened.records),
+                 "clean stop" if opened.clean else "the last process did not stop cleanly")
     return snapshotter, opened
 
 
@@ -103,6 +107,8 @@ async def _swap_on_hup(backends: Backends, settings: Settings, metrics: Metrics)
     it if it changed and passes the checks."""
     try:
         model = await backends.swap_model(backends.plants.models[backends.plants.default])
+    except ModelUnchangedError as exc:
+        log.info("SIGHUP: model kept: %s", exc.detail)
     except ModelRejectedError as exc:
         metrics.model_swaps.labels(outcome="refused").inc()
         log.error("SIGHUP: model not swapped: %s", exc.detail)

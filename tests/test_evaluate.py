@@ -347,4 +347,4 @@ def test_a_quadruple_tank_set_runs_its_class_filters(tmp_path):
         ev.evaluate(path, tmp_path / "out2", ["meta_filter"], model_path=evap_model,
                     progress=False)
     with pytest.raises(ValueError, match="written for the evaporator only"):
-        ev.evaluate(path, tmp_path / "out3", ["class_pf"], progress=False)
+        ev.evaluate(path, tmp_path / "out3", ["class_ekf_pf"], progress=False)

@@ -31,6 +31,10 @@ class ModelRejectedError(EvapError):
     status, kind = 422, "model_rejected"
 
 
+class ModelUnchangedError(ModelRejectedError):
+    """The file is the model running now (a SIGHUP without a new file: nothing to do)."""
+
+
 class SwapInProgressError(EvapError):
     status, kind = 409, "swap_in_progress"
 
@@ -102,7 +106,7 @@ def prepare(meta: MetaBackend, path: Path):  # a thread of its own: loading must
         raise ModelRejectedError(f"{path}: a dry step at the nominal operating point is "
                                  f"not finite ({r})")
     if engine.digest == meta.engine.digest:
-        raise ModelRejectedError(f"{path} is the model running now ({engine.digest})")
+        raise ModelUnchangedError(f"{path} is the model running now ({engine.digest})")
     return engine
 
 def begin_swap(meta: MetaBackend, engine) -> None:  # worker thread, between rounds
