@@ -22,6 +22,8 @@ from conftest import (
 )
 from sse_client import SSEReader
 
+from filters.ekf import EKF
+
 QUEUE = 1000  # events per reader: one batch of samples (below the default 1024)
 MAX_READERS = 6
 
@@ -111,9 +113,12 @@ def test_with_sample_adds_the_sample_of_each_estimate(server, http):
     est = http.post(f"/sessions/{sid}/samples",
                     json={"samples": [sample(data, k) for k in range(5)]}).json()["estimates"]
     got = reader.take(5)
+    ref = EKF(None, engine="filterpy")  # x_std is one standard deviation: sqrt(diag P[k|k])
     for k, e in enumerate(got):
         assert e.data["u"] == data["u"][0, k].tolist() and e.data["y"] == data["y"][0, k].tolist()
         assert e.data["x_hat"] == est[k]["x_hat"] and e.data["session_id"] == sid
+        ref.step(data["u"][0, k], data["y"][0, k])
+        np.testing.assert_allclose(e.data["x_std"], np.sqrt(np.diag(ref.P_post)), rtol=1e-9)
     reader.close()
 
 
