@@ -34,6 +34,29 @@ def qt_instance(seed: int) -> dict[str, np.ndarray]:
     return {k: v[0].numpy() for k, v in data.items() if isinstance(v, torch.Tensor)}
 
 
+def evaluate_meta_filter(d: dict) -> tuple[np.ndarray, np.ndarray]:
+    """x_hat, x_std (T, 4) of the shipped model on instance ``d`` through
+    ``training.evaluate``'s streaming path (no service)."""
+    from training.evaluate import Options, _meta_filter, run_backend
+
+    data = {k: d[k][None] for k in ("u", "y", "x", "params")}
+    run = run_backend("meta_filter", lambda p: _meta_filter(p, Options(QT_MODEL, plant=QT)),
+                      data, progress=False)
+    return run.x_hat[0], run.x_std[0]
+
+
+def stream_over_zenoh(session, inbox, sid: str, d: dict, n: int, backend: str) -> list[dict]:
+    """The first ``n`` samples of ``d`` on evap/<sid>/samples, the first naming the class and
+    ``backend`` (they create the session); the n estimates that come back."""
+    pub = sample_publisher(session, f"evap/{sid}/samples")
+    for k in range(n):
+        msg = {"u": d["u"][k].tolist(), "y": d["y"][k].tolist()}
+        if k == 0:
+            msg.update(plant="quadruple_tank", backend=backend)
+        pub.put(json.dumps(msg))
+    return messages_on(inbox, f"evap/{sid}/x_hat", n)
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = start_server(tmp_path_factory.mktemp("plants"),
@@ -94,8 +117,6 @@ def test_a_qt_ekf_session_with_the_instance_params_is_the_oracle_ekf(server):
 
 
 def test_a_qt_meta_filter_session_answers_what_training_evaluate_answers(server):
-    from training.evaluate import Options, _meta_filter, run_backend
-
     d = qt_instance(202)
     with httpx.Client(base_url=server.url, timeout=30) as c:
         sid = c.post("/sessions", json={"plant": "quadruple_tank",
@@ -103,11 +124,9 @@ def test_a_qt_meta_filter_session_answers_what_training_evaluate_answers(server)
         est = [c.post(f"/sessions/{sid}/samples",
                       json={"u": u.tolist(), "y": y.tolist()}).json()
                for u, y in zip(d["u"], d["y"], strict=True)]
-    data = {k: d[k][None] for k in ("u", "y", "x", "params")}
-    run = run_backend("meta_filter", lambda p: _meta_filter(p, Options(QT_MODEL, plant=QT)),
-                      data, progress=False)
-    np.testing.assert_allclose([e["x_hat"] for e in est], run.x_hat[0], atol=1e-4, rtol=0)
-    np.testing.assert_allclose([e["x_std"] for e in est], run.x_std[0], atol=1e-4, rtol=0)
+    x_hat, x_std = evaluate_meta_filter(d)
+    np.testing.assert_allclose([e["x_hat"] for e in est], x_hat, atol=1e-4, rtol=0)
+    np.testing.assert_allclose([e["x_std"] for e in est], x_std, atol=1e-4, rtol=0)
     assert all(e["in_support"] for e in est)  # PRBS within u_s +/- 1 V
 
 
@@ -152,13 +171,7 @@ def test_a_zenoh_sample_naming_its_class_creates_a_session_of_it(server):
         bad.put(json.dumps({"u": [3.0, 3.0], "y": [6.1], "plant": "quadruple_tank"}))
         err = messages_on(inbox, "evap/tank-bad/error", 1)[0]
         assert err["error"] == "invalid_input" and "y1 [V], y2 [V]" in err["detail"]
-        pub = sample_publisher(session, "evap/tank-7/samples")
-        for k in range(n):
-            msg = {"u": d["u"][k].tolist(), "y": d["y"][k].tolist()}
-            if k == 0:
-                msg.update(plant="quadruple_tank", backend="ekf")
-            pub.put(json.dumps(msg))
-        got = messages_on(inbox, "evap/tank-7/x_hat", n)
+        got = stream_over_zenoh(session, inbox, "tank-7", d, n, "ekf")
     assert {m["plant"] for m in got} == {"quadruple_tank"}
     assert [m["k"] for m in got] == list(range(n))
     ref = EKF(None, plant=QT)  # nominal parameters: the session was created without any
@@ -170,23 +183,13 @@ def test_a_zenoh_sample_naming_its_class_creates_a_session_of_it(server):
 
 
 def test_a_qt_meta_filter_session_over_zenoh_answers_what_training_evaluate_answers(server):
-    from training.evaluate import Options, _meta_filter, run_backend
-
     d = qt_instance(505)
     with zenoh_peer(server) as (session, inbox):
-        pub = sample_publisher(session, "evap/tank-9/samples")
-        for k in range(T):
-            msg = {"u": d["u"][k].tolist(), "y": d["y"][k].tolist()}
-            if k == 0:
-                msg.update(plant="quadruple_tank", backend="meta_filter")
-            pub.put(json.dumps(msg))
-        got = messages_on(inbox, "evap/tank-9/x_hat", T)
+        got = stream_over_zenoh(session, inbox, "tank-9", d, T, "meta_filter")
     assert [m["k"] for m in got] == list(range(T))
-    data = {k: d[k][None] for k in ("u", "y", "x", "params")}
-    run = run_backend("meta_filter", lambda p: _meta_filter(p, Options(QT_MODEL, plant=QT)),
-                      data, progress=False)
-    np.testing.assert_allclose([m["x_hat"] for m in got], run.x_hat[0], atol=1e-4, rtol=0)
-    np.testing.assert_allclose([m["x_std"] for m in got], run.x_std[0], atol=1e-4, rtol=0)
+    x_hat, x_std = evaluate_meta_filter(d)
+    np.testing.assert_allclose([m["x_hat"] for m in got], x_hat, atol=1e-4, rtol=0)
+    np.testing.assert_allclose([m["x_std"] for m in got], x_std, atol=1e-4, rtol=0)
 
 
 def test_a_qt_session_survives_a_restart_with_its_class(tmp_path):

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from filters.support import default_support
 from plants import registry
 from plants.declaration import PlantClass, PlantClassError
 from service.core.errors import UnknownPlantError
@@ -95,12 +96,11 @@ def describe(pc: PlantClass) -> dict:
     """A class as ``GET /plants`` lists it (without what the service adds: backends, model)."""
     def var(v) -> dict:
         return {"name": v.name, "unit": v.unit, "low": v.low, "high": v.high}
+    band = default_support(pc)  # u_s +/- u_amplitude, as the meta-filter's fallback support
     return {"name": pc.name, "description": pc.description, "fingerprint": pc.fingerprint,
             "Ts": pc.Ts, "states": [var(v) for v in pc.states],
             "inputs": [var(v) for v in pc.inputs], "outputs": [var(v) for v in pc.outputs],
             "params": {p: {"nominal": n, "spread": s} for p, n, s in
                        zip(pc.param_names, pc.nominal, pc.spread, strict=True)},
-            "input_band": {"u_low": [u - a for u, a in zip(pc.u_s, pc.u_amplitude, strict=True)],
-                           "u_high": [u + a for u, a in zip(pc.u_s, pc.u_amplitude,
-                                                           strict=True)]},
+            "input_band": {"u_low": band.u_low.tolist(), "u_high": band.u_high.tolist()},
             "x_s": list(pc.x_s), "u_s": list(pc.u_s)}
