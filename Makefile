@@ -10,9 +10,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
+# The tests run in parallel processes (pytest-xdist; each takes free ports and temporary
+# directories of its own): most of their time is spent waiting for servers, routers and
+# signals, so more workers than cores pay. TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 4
 test: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 run: $(VENV)/.installed
 	$(VENV)/bin/uvicorn service.app:app --host 127.0.0.1 --port $(PORT) --timeout-graceful-shutdown 3

@@ -3,12 +3,14 @@ loopback (explicit tcp/127.0.0.1 endpoints, multicast scouting off), seeded expe
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -26,6 +28,13 @@ ROOT = Path(__file__).resolve().parent.parent
 # temporary one each (start_server) unless a test names its own.
 os.environ.setdefault("EVAP_STATE", "off")
 MISSING_MODEL = "/nonexistent/meta_filter.pt"  # EKF-only servers start fast without a model
+# ... and without the other classes' models: an empty models directory (EVAP_MODELS) unless a
+# test names one. Loading the shipped quadruple-tank model imports torch and freezes the model
+# in every server, which more than doubled a start's CPU time (5.5 s against 2.2 s); the tests
+# of that model give its path.
+if "EVAP_MODELS" not in os.environ:
+    os.environ["EVAP_MODELS"] = tempfile.mkdtemp(prefix="evap-no-models-")
+    atexit.register(os.rmdir, os.environ["EVAP_MODELS"])
 # A tiny model exported before the strided cache layout (the cache was (layer, slot, position,
 # key|value, head, d_head), gathered at every step) and before the bfloat16 cache: such files
 # must keep working.

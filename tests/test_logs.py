@@ -21,7 +21,8 @@ def _sigterm(server) -> int:
 
 
 def test_text_lines_say_what_was_loaded_what_was_evicted_and_the_drain(tmp_path):
-    srv = start_server(tmp_path, EVAP_ZENOH="off", EVAP_IDLE_TIMEOUT_S="1")
+    # EVAP_MODELS as by default (the shipped models directory): its model's line is logged
+    srv = start_server(tmp_path, EVAP_ZENOH="off", EVAP_IDLE_TIMEOUT_S="1", EVAP_MODELS="")
     try:
         r = httpx.post(srv.url + "/sessions", json={"backend": "ekf", "session_id": "idle-1"})
         assert r.status_code == 201, r.text

@@ -50,8 +50,9 @@ def model(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(serve, model):
+    # EVAP_MODELS="": the shipped models directory, so the other classes' sessions open too
     return serve(EVAP_ZENOH="off", EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND="ekf",
-                 EVAP_MAX_SESSIONS="4096")
+                 EVAP_MAX_SESSIONS="4096", EVAP_MODELS="")
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +62,7 @@ def keyed(serve, model, tmp_path_factory):
     key = add_key(path, "ops", Role.admin)
     add_key(path, "acme", Role.writer)
     server = serve(EVAP_ZENOH="off", EVAP_MODEL=str(model), EVAP_DEFAULT_BACKEND="ekf",
-                   EVAP_MAX_SESSIONS="4096", EVAP_API_KEYS=str(path))
+                   EVAP_MAX_SESSIONS="4096", EVAP_API_KEYS=str(path), EVAP_MODELS="")
     return server, {"Authorization": f"Bearer {key}"}
 
 
