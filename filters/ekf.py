@@ -207,8 +207,12 @@ class _KalmanStep:
         Raises ``ValueError`` for malformed input and ``FloatingPointError`` when the
         result is not finite; in both cases the filter is left as before the call.
         """
-        u = as_vector(u, self.nu, "u")
-        y = as_vector(y, self.ny, "y")
+        return self.step_valid(as_vector(u, self.nu, "u"), as_vector(y, self.ny, "y"))
+
+    def step_valid(self, u: np.ndarray, y: np.ndarray) -> Estimate:
+        """:meth:`step` of ``u`` and ``y`` known to be finite float64 arrays of lengths nu and
+        ny (the service's parser and length check made sure): the same step, without
+        checking them again."""
         if self.engine == "casadi":
             np.copyto(self._u, u)
             np.copyto(self._y, y)

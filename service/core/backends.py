@@ -196,8 +196,8 @@ class EKFBackend(Backend):
     def step_many(self, filters, U, Y):
         out: list[Estimate | Exception] = []
         for f, u, y in zip(filters, U, Y, strict=True):
-            try:
-                out.append(f.step(u, y))
+            try:  # parse_samples and check_lengths made u and y finite, of the class's lengths
+                out.append(f.step_valid(u, y))
             except (FloatingPointError, ValueError) as exc:  # the filter is left unchanged
                 out.append(exc)
         return out

@@ -34,6 +34,12 @@ SamplesBody = Annotated[
     Discriminator(_which),
 ]
 _SAMPLES = TypeAdapter(SamplesBody)
+# The discriminator is a Python callable: the tagged union parses the JSON into Python objects
+# first, then validates them. One adapter per body parses the bytes directly, 0.6x the time;
+# it is tried first, chosen by a byte test, and the tagged union decides whenever it fails,
+# so that what is accepted and every error are the tagged union's (a body that passes one
+# adapter is of that tag: extra keys are forbidden, and a batch requires "samples").
+_SAMPLE, _BATCH = TypeAdapter(Sample), TypeAdapter(SampleBatch)
 
 
 class Samples(NamedTuple):
@@ -58,22 +64,26 @@ def parse_samples(raw: bytes, max_samples: int | None = None) -> Samples:
         raise BatchTooLargeError(f"{raw.count(b'{') - 1} samples in one request; at most "
                                  f"{max_samples} (EVAP_MAX_BATCH_SAMPLES)")
     try:
-        body = _SAMPLES.validate_json(raw)
-    except ValidationError as exc:
-        raise from_validation(exc.errors()) from None
-    batch = isinstance(body, SampleBatch)
-    samples = body.samples if batch else [body]
-    if batch:
-        _same_lengths(samples)
-        tagged = [i for i, s in enumerate(samples) if s.plant is not None or
-                  s.backend is not None]
-        if tagged:
-            raise InvalidInputError(f"samples[{tagged[0]}]: a batch names its plant and "
-                                    "backend once, beside 'samples', not per sample")
+        body = (_BATCH if b'"samples"' in raw else _SAMPLE).validate_json(raw)
+    except ValidationError:
+        try:
+            body = _SAMPLES.validate_json(raw)
+        except ValidationError as exc:
+            raise from_validation(exc.errors()) from None
+    if isinstance(body, Sample):  # the common case, one sample: no lists of lists
+        t = None if body.t is None else np.array([body.t])
+        return Samples(np.array(body.u)[None], np.array(body.y)[None], False, body.plant,
+                       body.backend, t)
+    samples = body.samples
+    _same_lengths(samples)
+    tagged = [i for i, s in enumerate(samples) if s.plant is not None or s.backend is not None]
+    if tagged:
+        raise InvalidInputError(f"samples[{tagged[0]}]: a batch names its plant and "
+                                "backend once, beside 'samples', not per sample")
     t = None
     if any(s.t is not None for s in samples):
         t = np.array([np.nan if s.t is None else s.t for s in samples])
-    return Samples(np.array([s.u for s in samples]), np.array([s.y for s in samples]), batch,
+    return Samples(np.array([s.u for s in samples]), np.array([s.y for s in samples]), True,
                    body.plant, body.backend, t)
 
 
