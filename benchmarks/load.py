@@ -16,6 +16,18 @@ loopback, multicast off), then:
   latency p50/p99 and the estimates lost. Two modes, side by side: *windowed* (at most
   ``--zenoh-window`` samples in flight, one run) and *burst* (no window: every sample
   published as fast as the peer can, ``--burst-runs`` runs, each with fresh sessions).
+  Each burst follows one of :mod:`benchmarks.trivial_zenoh` (a peer that parses each sample
+  and answers a constant, running beside the service): ``over_trivial_per_run`` is each
+  burst's rate over its neighbour's, ``median_over_trivial`` their median.
+
+Each HTTP leg follows a wrk run of the same length on :mod:`benchmarks.trivial_app` (parse a
+sample, answer a constant): ``over_trivial``. The machine's pace drifts within seconds on a
+shared host, so each ratio is taken between neighbours in time.
+
+Each backend runs in each of ``--configs``: ``defaults``, the service as a user starts it (the
+SQLite state store on, access keys on: every request carries ``Authorization: Bearer``), and
+``lean`` (state store off, no keys). ``summary`` holds the ratios of every backend and
+configuration.
 
 The cost of access keys (SPEC 7): ``--keys on`` runs the HTTP legs against a service with a
 keys file (every request carries ``Authorization: Bearer``). ``--keys both`` runs
@@ -41,16 +53,27 @@ import json
 import os
 import platform
 import queue
+import signal
+import subprocess
 import sys
 import tempfile
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import httpx
 import numpy as np
 
-from benchmarks.harness import ROOT, emit, service_env, start_service, wait_for
+from benchmarks.harness import (
+    ROOT,
+    emit,
+    free_port,
+    pinned,
+    service_env,
+    start_service,
+    wait_for,
+)
 from benchmarks.keys import cost_of_keys
 from benchmarks.wrk import N_SESSIONS, bench_baseline, bench_http, sample_bodies
 from service.zenoh.config import client_config
@@ -98,10 +121,14 @@ class EstimateCounter:
         self.inbox.put(None)
 
 
-def _subscriber_known(z, url: str, bodies: list[str]) -> None:
+def _auth(key: str | None) -> dict:
+    return {"Authorization": f"Bearer {key}"} if key else {}
+
+
+def _subscriber_known(z, url: str, bodies: list[str], key: str | None = None) -> None:
     """Return once the service publishes to this peer: an estimate of a probe session, fed
     over HTTP, came back (what it publishes before it knows the subscriber goes nowhere)."""
-    with httpx.Client(base_url=url, timeout=30.0) as http:
+    with httpx.Client(base_url=url, timeout=30.0, headers=_auth(key)) as http:
         probe = http.post("/sessions", json={"backend": "ekf"}).json()["session_id"]
         seen = threading.Event()
         sub = z.declare_subscriber(f"evap/{probe}/x_hat", lambda s: seen.set())
@@ -111,15 +138,31 @@ def _subscriber_known(z, url: str, bodies: list[str]) -> None:
         http.delete(f"/sessions/{probe}")
 
 
-def zenoh_run(z, url: str, backend: str, per_session: int, window: int | None,
-              bodies: list[str], timeout_s: float = 120.0) -> dict:
+def _trivial_known(z) -> None:
+    """Return once the trivial estimator answers this peer: a probe sample's estimate came
+    back (its first publications may go out before it knows the subscriber)."""
+    seen = threading.Event()
+    sub = z.declare_subscriber("evap/probe/x_hat", lambda s: seen.set())
+    body = json.dumps(sample_bodies(1, seed=0)[0])
+    wait_for(lambda: z.put("evap/probe/samples", body) or seen.wait(0.2),
+             what="the trivial estimator's probe estimate")
+    sub.undeclare()
+
+
+def zenoh_run(z, url: str | None, backend: str, per_session: int, window: int | None,
+              bodies: list[str], timeout_s: float = 120.0, key: str | None = None) -> dict:
     """One run: fresh sessions over REST, every sample published, the estimates counted.
-    ``window``: at most that many samples in flight; None: a burst, no waiting at all."""
+    ``window``: at most that many samples in flight; None: a burst, no waiting at all.
+    ``url`` None: the trivial estimator (:mod:`benchmarks.trivial_zenoh`), fresh ids of its
+    own, no REST."""
     import zenoh
 
-    with httpx.Client(base_url=url, timeout=30.0) as http:
-        ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
-               for _ in range(N_SESSIONS)]
+    if url is None:
+        ids = [uuid.uuid4().hex for _ in range(N_SESSIONS)]
+    else:
+        with httpx.Client(base_url=url, timeout=30.0, headers=_auth(key)) as http:
+            ids = [http.post("/sessions", json={"backend": backend}).json()["session_id"]
+                   for _ in range(N_SESSIONS)]
     counter = EstimateCounter(ids, per_session)
     subs = [z.declare_subscriber(f"evap/*/{topic}", counter.on_message)
             for topic in ("x_hat", "error")]
@@ -142,9 +185,10 @@ def zenoh_run(z, url: str, backend: str, per_session: int, window: int | None,
     for x in subs + pubs:
         x.undeclare()
     counter.stop()
-    with httpx.Client(base_url=url, timeout=30.0) as http:
-        for sid in ids:
-            http.delete(f"/sessions/{sid}")
+    if url is not None:
+        with httpx.Client(base_url=url, timeout=30.0, headers=_auth(key)) as http:
+            for sid in ids:
+                http.delete(f"/sessions/{sid}")
     got = np.isfinite(counter.got_at)
     lat = (counter.got_at - sent_at)[got] * 1e3
     return {"samples_per_s": float(got.sum() / (np.nanmax(counter.got_at) - t0)),
@@ -154,26 +198,88 @@ def zenoh_run(z, url: str, backend: str, per_session: int, window: int | None,
             "complete": bool(complete)}
 
 
+def _bursts(bursts: list[dict], per_session: int) -> dict:
+    rates = [r["samples_per_s"] for r in bursts]
+    return {"sessions": N_SESSIONS, "samples_per_session": per_session, "runs": len(bursts),
+            "lost_per_run": [r["lost"] for r in bursts],
+            "out_of_order_per_run": [r["out_of_order"] for r in bursts],
+            "samples_per_s_min": min(rates, default=None),
+            "samples_per_s_median": float(np.median(rates)) if rates else None,
+            "all_complete_in_order": all(r["lost"] == 0 and r["out_of_order"] == 0
+                                         for r in bursts),
+            "each_run": bursts}
+
+
+class TrivialZenoh:
+    """:mod:`benchmarks.trivial_zenoh` (parse, answer a constant) in a process of its own and
+    a peer of this process connected to it: the ceiling a Zenoh peer and Python give on this
+    machine, measured burst by burst beside the service's."""
+
+    def __init__(self, log_dir: Path, cpus: set[int] | None = None):
+        import zenoh
+
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self._log = (log_dir / "trivial_zenoh.log").open("wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "benchmarks.trivial_zenoh", "--listen", endpoint], cwd=ROOT,
+            env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.PIPE,
+            stderr=self._log, preexec_fn=pinned(cpus))
+        try:
+            if self.proc.stdout.readline().strip() != b"ready":
+                raise RuntimeError(f"benchmarks.trivial_zenoh did not start (exit "
+                                   f"{self.proc.poll()}); see {self._log.name}")
+            self.z = zenoh.open(client_config([endpoint], mode="peer"))
+            _trivial_known(self.z)
+        except BaseException:
+            self.close()
+            raise
+
+    def burst(self, per_session: int, bodies: list[str]) -> dict:
+        return zenoh_run(self.z, None, "trivial", per_session, None, bodies)
+
+    def close(self) -> None:
+        if getattr(self, "z", None) is not None:
+            self.z.close()
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        self._log.close()
+
+
 def bench_zenoh(url: str, endpoint: str, backend: str, per_session: int, window: int,
-                burst_runs: int) -> dict:
+                burst_runs: int, key: str | None = None,
+                trivial: TrivialZenoh | None = None) -> dict:
+    """One windowed run, then ``burst_runs`` bursts; with ``trivial``, each burst follows one of
+    the trivial estimator's (the machine's pace drifts within seconds here: a ratio is taken
+    between neighbours, and its median reported)."""
     import zenoh
 
     bodies = [json.dumps(b) for b in sample_bodies(512, seed=2)]
+    bursts, trivials = [], []
     with zenoh.open(client_config([endpoint], mode="peer")) as z:
-        _subscriber_known(z, url, bodies)
-        windowed = zenoh_run(z, url, backend, per_session, window, bodies)
-        bursts = [zenoh_run(z, url, backend, per_session, None, bodies)
-                  for _ in range(burst_runs)]
-    rates = [r["samples_per_s"] for r in bursts]
-    common = {"sessions": N_SESSIONS, "samples_per_session": per_session}
-    return {"windowed": {**windowed, **common, "window": window},
-            "burst": {**common, "runs": len(bursts), "lost_per_run": [r["lost"] for r in bursts],
-                      "out_of_order_per_run": [r["out_of_order"] for r in bursts],
-                      "samples_per_s_min": min(rates, default=None),
-                      "samples_per_s_median": float(np.median(rates)) if rates else None,
-                      "all_complete_in_order": all(r["lost"] == 0 and r["out_of_order"] == 0
-                                                   for r in bursts),
-                      "each_run": bursts}}
+        _subscriber_known(z, url, bodies, key)
+        windowed = zenoh_run(z, url, backend, per_session, window, bodies, key=key)
+        for _ in range(burst_runs):
+            if trivial is not None:
+                trivials.append(trivial.burst(per_session, bodies))
+            bursts.append(zenoh_run(z, url, backend, per_session, None, bodies, key=key))
+    out = {"windowed": {**windowed, "sessions": N_SESSIONS, "samples_per_session": per_session,
+                        "window": window},
+           "burst": _bursts(bursts, per_session)}
+    if trivials:
+        ratios = [b["samples_per_s"] / t["samples_per_s"]
+                  for b, t in zip(bursts, trivials, strict=True)]
+        out["burst"].update(over_trivial_per_run=ratios,
+                            median_over_trivial=float(np.median(ratios)))
+        out["trivial_burst"] = _bursts(trivials, per_session)
+    return out
+
+
+# The configurations a run compares (``--configs``): the service as a user starts it, and
+# without what it spends beside estimation.
+CONFIGS = {"defaults": {"state": True, "keys": True}, "lean": {"state": False, "keys": False}}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -190,8 +296,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--burst-runs", type=int, default=10, help="Zenoh bursts (no window)")
     ap.add_argument("--no-http", action="store_true", help="skip the HTTP legs (wrk)")
     ap.add_argument("--no-zenoh", action="store_true", help="skip the Zenoh legs")
-    ap.add_argument("--keys", choices=("off", "on", "both"), default="off",
-                    help="HTTP legs without access keys, with them, or both alternated")
+    ap.add_argument("--configs", default="defaults,lean",
+                    help="service configurations, each run in turn: defaults (as a user starts "
+                         "it: SQLite state store on, access keys on) and lean (state store "
+                         "off, no keys)")
+    ap.add_argument("--keys", choices=("off", "on", "both"), default=None,
+                    help="off/on: every configuration without access keys or with them; both: "
+                         "the cost of keys, rounds of a fresh pair (benchmarks.keys)")
     ap.add_argument("--keys-rounds", type=int, default=16,
                     help="--keys both: rounds of a fresh pair (default: %(default)s)")
     ap.add_argument("--keys-control", action="store_true",
@@ -207,6 +318,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", default=None, help="write the results here too")
     a = ap.parse_args(argv)
     a.pin = {"service": {0}, "client": {1}} if a.pin else {}
+    a.configs = [c.strip() for c in a.configs.split(",") if c.strip()]
+    unknown = sorted(set(a.configs) - set(CONFIGS))
+    if unknown:
+        ap.error(f"--configs: unknown {', '.join(unknown)}; choose from {', '.join(CONFIGS)}")
 
     model, model_note = Path(a.model), "shipped"
     tmp = Path(tempfile.mkdtemp(prefix="evap-load-"))
@@ -224,24 +339,33 @@ def main(argv: list[str] | None = None) -> dict:
                         "keys": a.keys,
                         "pinned": {k: sorted(v) for k, v in a.pin.items()} or None},
            "backends": {}}
-    if not a.no_http:
-        print(f"baseline: trivial FastAPI endpoint with wrk for {a.seconds:g} s ...",
-              file=sys.stderr)
-        out["baseline_trivial_endpoint"] = bench_baseline(a.seconds, a.wrk_threads, tmp, a.pin)
+    trivial = None if a.no_zenoh else TrivialZenoh(tmp, a.pin.get("service"))
+    try:
+        _run_backends(a, out, backends, model, tmp, trivial)
+    finally:
+        if trivial is not None:
+            trivial.close()
+    out["machine"]["loadavg_after"] = os.getloadavg()
+    emit(out, a.json)
+    return out
+
+
+def _run_backends(a, out: dict, backends: list[str], model: Path, tmp: Path,
+                  trivial: TrivialZenoh | None) -> None:
     kv_caches = [kv.strip() for kv in a.kv_cache.split(",") if kv.strip()]
     runs = [(backend, kv) for backend in backends
             for kv in (kv_caches if backend == "meta_filter" else ["float32"])]
-    key = None
-    if a.keys == "on":
-        from service.access.keyfile import Role, add_key
+    configs = a.configs
+    from service.access.keyfile import Role, add_key
 
-        key = add_key(tmp / "keys.txt", "bench", Role.writer)
+    key = add_key(tmp / "keys.txt", "bench", Role.writer)
+    out["summary"] = {}
     for backend, kv_cache in runs:
         label = backend if kv_cache == "float32" else f"{backend}@{kv_cache}"
         env = {**service_env(backend, str(model), a.microbatch_ms, a.threads),
                "EVAP_KV_CACHE": kv_cache}
         cpus = a.pin.get("service")
-        res = {}
+        res, summary = {}, {}
         if not a.no_http and a.keys == "both":  # fresh pairs of its own, before the rest
             res["http_keys"] = cost_of_keys(backend, a.keys_rounds, a.seconds, a.wrk_threads,
                                             env, control=a.keys_control,
@@ -250,26 +374,42 @@ def main(argv: list[str] | None = None) -> dict:
         if a.no_zenoh and (a.no_http or a.keys == "both"):
             out["backends"][label] = res
             continue
-        # Zenoh on (it publishes every estimate); with --keys on, the keys file
-        server = start_service(tmp, cpus=cpus, EVAP_ZENOH="on", **env,
-                               **({"EVAP_API_KEYS": str(tmp / "keys.txt")} if key else {}))
-        try:
-            if not a.no_http and a.keys != "both":
-                print(f"{label}: HTTP with wrk for {a.seconds:g} s (keys {a.keys}) ...",
-                      file=sys.stderr)
-                res["http"] = {**bench_http(server.url, backend, a.seconds, a.wrk_threads, key,
-                                            a.pin.get("client")), "keys": a.keys}
-            if not a.no_zenoh:
-                print(f"{label}: Zenoh, {N_SESSIONS} x {a.zenoh_samples} samples, windowed "
-                      f"and {a.burst_runs} bursts ...", file=sys.stderr)
-                res["zenoh"] = bench_zenoh(server.url, server.zenoh_endpoint, backend,
-                                           a.zenoh_samples, a.zenoh_window, a.burst_runs)
-        finally:
-            server.stop()
+        for config in configs:
+            keys_on = CONFIGS[config]["keys"] if a.keys in (None, "both") else a.keys == "on"
+            state = (f"sqlite:///{tmp.resolve() / f'{label}-{config}.sqlite'}"
+                     if CONFIGS[config]["state"] else "off")
+            # Zenoh on (it publishes every estimate); keys on: the keys file
+            server = start_service(tmp, cpus=cpus, EVAP_ZENOH="on", **env, EVAP_STATE=state,
+                                   **({"EVAP_API_KEYS": str(tmp / "keys.txt")} if keys_on
+                                      else {}))
+            leg, summary[config] = {"state": state.split(":")[0], "keys": keys_on}, {}
+            try:
+                if not a.no_http and a.keys != "both":
+                    # the trivial endpoint right before, as its neighbour in time
+                    print(f"{label} ({config}): the trivial FastAPI endpoint, then the service, "
+                          f"with wrk for {a.seconds:g} s each ...", file=sys.stderr)
+                    base = bench_baseline(a.seconds, a.wrk_threads, tmp, a.pin)
+                    leg["http"] = h = bench_http(server.url, backend, a.seconds, a.wrk_threads,
+                                                 key if keys_on else None, a.pin.get("client"))
+                    h["trivial_endpoint_requests_per_s"] = base["requests_per_s"]
+                    h["over_trivial"] = h["samples_per_s"] / base["requests_per_s"]
+                    summary[config]["http_over_trivial"] = h["over_trivial"]
+                if not a.no_zenoh:
+                    print(f"{label} ({config}): Zenoh, {N_SESSIONS} x {a.zenoh_samples} "
+                          f"samples, windowed and {a.burst_runs} bursts ...", file=sys.stderr)
+                    leg["zenoh"] = z = bench_zenoh(server.url, server.zenoh_endpoint, backend,
+                                                   a.zenoh_samples, a.zenoh_window,
+                                                   a.burst_runs, key if keys_on else None,
+                                                   trivial)
+                    b = z["burst"]
+                    summary[config]["zenoh_burst_median_over_trivial"] = b["median_over_trivial"]
+                    summary[config]["zenoh_burst_all_complete_in_order"] = (
+                        b["all_complete_in_order"])
+            finally:
+                server.stop()
+            res[config] = leg
         out["backends"][label] = res
-    out["machine"]["loadavg_after"] = os.getloadavg()
-    emit(out, a.json)
-    return out
+        out["summary"][label] = summary
 
 
 if __name__ == "__main__":
