@@ -23,11 +23,11 @@ A filter is a per-session object and is not thread-safe; the service holds a loc
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from filters import casadi_model
 from filters.base import Estimate
@@ -75,16 +75,23 @@ def every_parameter_augment(pc: PlantClass) -> dict[str, float]:
     return {p.name: (p.spread * p.nominal) ** 2 / 3.0 for p in pc.params if p.spread > 0}
 
 
-class _FilterpyEKF(ExtendedKalmanFilter):
+@functools.cache
+def _filterpy_ekf_class() -> type:
     """filterpy's EKF with the nonlinear prediction ``x = f(x, u, p)`` (filterpy's own
-    ``predict_x`` is linear); the caller sets ``F`` at ``x_hat[k|k]`` before ``predict``."""
+    ``predict_x`` is linear); the caller sets ``F`` at ``x_hat[k|k]`` before ``predict``.
+    Defined on first use: filterpy imports scipy.stats, which took 1.4 s of a service's start,
+    and the service's engine (casadi) never needs it."""
+    from filterpy.kalman import ExtendedKalmanFilter
 
-    def __init__(self, dim_x: int, dim_z: int, f: ca.Function, p: np.ndarray):
-        super().__init__(dim_x, dim_z)
-        self._f, self._p = f, p
+    class _FilterpyEKF(ExtendedKalmanFilter):
+        def __init__(self, dim_x: int, dim_z: int, f: ca.Function, p: np.ndarray):
+            super().__init__(dim_x, dim_z)
+            self._f, self._p = f, p
 
-    def predict_x(self, u=0):
-        self.x = np.asarray(self._f(self.x.ravel(), u, self._p)).reshape(-1, 1)
+        def predict_x(self, u=0):
+            self.x = np.asarray(self._f(self.x.ravel(), u, self._p)).reshape(-1, 1)
+
+    return _FilterpyEKF
 
 
 class _KalmanStep:
@@ -138,7 +145,7 @@ class _KalmanStep:
                 self._buf.set_res(i, memoryview(a))
         else:
             self._F = casadi_model.jacobian_function(f)
-            self._kf = _FilterpyEKF(self.nx, self.ny, f, self._p)
+            self._kf = _filterpy_ekf_class()(self.nx, self.ny, f, self._p)
             self._kf.Q, self._kf.R = self._Q.copy(), self._R.copy()
         self.reset()
 

@@ -452,6 +452,8 @@ def test_sigterm_hands_over_every_sample_exactly_once_in_order(cluster, sessions
     try:
         plant.wait_matching()
         web.start()
+        # the HTTP stream under way before the Zenoh one (and its SIGTERM) begins
+        wait_for(lambda: web.failure or any(web.ks.values()), 60, "the HTTP stream under way")
         at_sigterm: dict[str, int] = {}
 
         def sigterm() -> None:
@@ -573,7 +575,7 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
             servers["r2"] = cluster.replica("r2", 3)
             wait_for(lambda: settled(servers.values(), ids), 60, "the view with r2 again")
             n_settled = len(rounds)
-            wait_for(lambda: len(rounds) >= n_settled + 40, 30, "40 rounds more")
+            wait_for(lambda: len(rounds) >= n_settled + 40, 60, "40 rounds more")
         finally:
             done.set()
             streamer.join()

@@ -24,7 +24,10 @@ import zenoh
 from conftest import experiments, reference_estimates, wait_for, zenoh_config
 
 N_SESSIONS, T = 16, 200
-STALL_S = 2.0
+# The subscriber's stall: a loop blocked on the congested link would answer /healthz only
+# after it; a loop that is not answers within a quarter of it (the burst it works through
+# meanwhile shares two cores with the other tests).
+STALL_S = 4.0
 SMALL_BUFFERS = "{ transport: { link: { tcp: { so_sndbuf: 4096 } } } }\n"
 
 
@@ -108,8 +111,8 @@ def congested(serve, zenoh_file):
 @pytest.mark.parametrize("run", range(3))
 def test_burst_into_a_congested_link_loses_nothing(congested, data, run):
     ids, estimates, errors, slowest = burst(congested, data)
-    # A loop blocked on the congested link would answer only after the 2 s stall.
-    assert slowest < 0.5, f"/healthz took {slowest:.2f} s while the link was congested"
+    # A loop blocked on the congested link would answer only after the stall.
+    assert slowest < STALL_S / 4, f"/healthz took {slowest:.2f} s while the link was congested"
     assert {sid: len(e) for sid, e in estimates.items()} == dict.fromkeys(ids, T)
     assert all(e == [] for e in errors.values())
     for sid in ids:
