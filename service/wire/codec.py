@@ -114,9 +114,25 @@ def estimate_payload(session_id: str, backend: str, est: Estimate, plant: str) -
 
 def x_hat_payload(sid: str, est: Estimate, backend: str, extra: dict | None,
                   plant: str) -> str:
-    """:func:`estimate_payload` as Zenoh text; a replica adds its id and epoch (SPEC 9)."""
-    body = estimate_payload(sid, backend, est, plant)
-    return json.dumps(body if extra is None else {**body, **extra})
+    """:func:`estimate_payload` as Zenoh text, ``json.dumps`` of it exactly; a replica adds its
+    id and epoch (SPEC 9). Written out here rather than by ``json.dumps`` of a dict: the
+    publisher thread holds the GIL while it builds the text, and this takes half as long."""
+    x_hat = ", ".join(map(repr, est.x_hat.tolist()))
+    x_std = ", ".join(map(repr, est.x_std.tolist()))
+    if extra is not None or "n" in x_hat or "n" in x_std:  # nan, inf: JSON spells them
+        body = estimate_payload(sid, backend, est, plant)  # otherwise (and extra: rare)
+        return json.dumps(body if extra is None else {**body, **extra})
+    more = ""
+    if est.in_support is not None:
+        more = ', "in_support": true' if est.in_support else ', "in_support": false'
+    if est.gap_periods is not None:
+        more += f', "gap_periods": {int(est.gap_periods)}'
+    return (f'{{"session_id": {_string(sid)}, "k": {int(est.k)}, "x_hat": [{x_hat}], '
+            f'"x_std": [{x_std}]{more}, "backend": {_string(backend)}, '
+            f'"plant": {_string(plant)}}}')
+
+
+_string = json.encoder.encode_basestring_ascii  # what json.dumps writes a str as
 
 
 def session_created(s: Session) -> dict:
