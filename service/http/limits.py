@@ -81,8 +81,11 @@ class BodyLimit:
             nonlocal seen, done
             if done:
                 return await receive()
+            # asyncio.timeout_at, not wait_for: wait_for runs receive() as a task of its own,
+            # a task and a loop turn per request although the body is there already
             try:
-                message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
             except TimeoutError:
                 raise BodyTimeoutError(
                     f"the request body did not arrive whole within {settings.body_timeout_s:g} "

@@ -65,6 +65,7 @@ log = logging.getLogger("evap.zenoh")
 
 SAMPLES_KEY = "evap/*/samples"
 DRAIN_MAX = 1024  # messages handled per event-loop callback
+LEND_EVERY_S = 0.001  # the publisher thread is lent the loop's time at most this often
 
 
 Stamp = tuple[int, str]  # the router's hybrid-logical-clock time (ntp64) and its id
@@ -130,6 +131,7 @@ class ZenohBridge:
         self.routing: Routing | None = None  # replicas only (None: every session local)
         self._drain_due = False
         self._lend_due = False  # a lend to the publisher thread is scheduled
+        self._last_lend = float("-inf")  # when the last one ran (loop time)
 
     @property
     def up(self) -> bool:
@@ -302,9 +304,17 @@ class ZenohBridge:
                 s, est, None if p is None else {"replica": p.replica_id, "epoch": p.epoch})
             if not self._lend_due:
                 self._lend_due = True
-                self._loop.call_soon(self._lend)
+                # At most one lend per LEND_EVERY_S: under HTTP load every request's round
+                # has one estimate, and waking the thread once per round cost 15 % of the
+                # loop's samples (py-spy); a lone estimate, or a burst's rounds, are lent at once.
+                wait = self._last_lend + LEND_EVERY_S - self._loop.time()
+                if wait > 0:
+                    self._loop.call_later(wait, self._lend)
+                else:
+                    self._loop.call_soon(self._lend)
 
     def _lend(self) -> None:
         self._lend_due = False
+        self._last_lend = self._loop.time()
         if self.publications is not None:
             self.publications.lend()

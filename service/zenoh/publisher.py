@@ -19,8 +19,9 @@ fifth of the event loop's samples in ``put`` under a Zenoh burst.
 - ``evap_zenoh_published_total{topic}`` counts the messages handed to Zenoh (``put``
   returned), not the calls; the thread adds its count each time its queue runs empty and at
   least every ``SWEEP_S``.
-- The event loop lends the thread its time (:meth:`Publications.lend`): after the loop has
-  queued estimates it waits, with the GIL released, until the thread has emptied its queue,
+- The event loop lends the thread its time (:meth:`Publications.lend`, at most once a
+  millisecond: :data:`service.zenoh.bridge.LEND_EVERY_S`): after the loop has queued
+  estimates it waits, with the GIL released, until the thread has emptied its queue,
   ``LEND_MAX_S`` at most. Why: ``put`` releases the GIL, so a thread that puts while the loop
   is busy gets the GIL back only when the loop lets go of it (at its next wait on the network,
   or when the interpreter forces a switch, every 5 ms): about one put per turn, and under a
@@ -122,9 +123,14 @@ class Publications:
 
     # --- any thread -----------------------------------------------------------------------
     def estimate(self, s: Session, est: Estimate, extra: dict | None = None) -> None:
+        """Queue an estimate without waking the thread: the caller lends it its time
+        (:meth:`lend`, which wakes it) once it has queued what it has. Waking it once per
+        estimate took 15 % of the event loop's samples (an Event's lock and a futex call each;
+        py-spy on the service under ``benchmarks.load``'s HTTP leg, where every request's
+        round has one estimate)."""
         b = s.backend
         self._enqueue(f"evap/{s.id}/x_hat", s, (s.id, est, b.name, extra, b.plant.name),
-                      "x_hat", est.k)
+                      "x_hat", est.k, wake=False)
 
     def error(self, sid: str, owner: Session | None, kind: str, detail: str,
               **extra) -> None:
@@ -142,7 +148,8 @@ class Publications:
                 loss = self._losses[(sid, reason)] = Loss()
             loss.add(k)
 
-    def _enqueue(self, key: str, owner, body, topic: str, k: int | None) -> None:
+    def _enqueue(self, key: str, owner, body, topic: str, k: int | None,
+                 wake: bool = True) -> None:
         if len(self._queue) >= self._maxsize:  # bounded: a stalled network never grows memory
             sid = key.split("/")[1]
             if topic == "x_hat":
@@ -153,13 +160,17 @@ class Publications:
         self._queue.append((key, owner, body, topic))
         # Append, then look: the thread says it sleeps, then looks once more before it
         # waits, so (the GIL orders the two) one of the two sides always sees the other.
-        if self._sleeping:
+        if wake and self._sleeping:
             self._wake.set()
 
     def lend(self, max_s: float = LEND_MAX_S) -> None:
         """The event loop's thread, after queueing: wait (GIL released) until the publisher
         thread has emptied the queue, ``max_s`` at most (see the module docstring)."""
-        if not self._queue or self._congested:
+        if not self._queue:
+            return
+        if self._congested:  # no waiting; the thread is busy, or (just caught up) wakes here
+            if self._sleeping:
+                self._wake.set()
             return
         self._emptied.clear()  # cleared, then the thread woken: it sets it once empty again
         if self._sleeping:
