@@ -52,13 +52,18 @@ class Uvicorn:
     zenoh_endpoint: str | None = None
 
     def stop(self, timeout: float = 30.0) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)  # graceful: the app's shutdown runs
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc, timeout)  # graceful: the app's shutdown runs
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """SIGINT, then SIGKILL if ``proc`` has not exited within ``timeout`` seconds; reaped."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def pinned(cpus: set[int] | None) -> Callable[[], None] | None:

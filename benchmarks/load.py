@@ -53,7 +53,6 @@ import json
 import os
 import platform
 import queue
-import signal
 import subprocess
 import sys
 import tempfile
@@ -72,6 +71,7 @@ from benchmarks.harness import (
     pinned,
     service_env,
     start_service,
+    stop_process,
     wait_for,
 )
 from benchmarks.keys import cost_of_keys
@@ -219,6 +219,7 @@ class TrivialZenoh:
         import zenoh
 
         endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.z = None
         self._log = (log_dir / "trivial_zenoh.log").open("wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "benchmarks.trivial_zenoh", "--listen", endpoint], cwd=ROOT,
@@ -238,13 +239,9 @@ class TrivialZenoh:
         return zenoh_run(self.z, None, "trivial", per_session, None, bodies)
 
     def close(self) -> None:
-        if getattr(self, "z", None) is not None:
+        if self.z is not None:
             self.z.close()
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        stop_process(self.proc, 10.0)
         self._log.close()
 
 

@@ -7,7 +7,6 @@ import atexit
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -21,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.harness import free_port, wait_for  # noqa: F401 (tests import them from here)
+from benchmarks.harness import free_port, stop_process, wait_for  # noqa: F401 (tests import them from here)
 
 ROOT = Path(__file__).resolve().parent.parent
 # Apps built in the test process keep no state file in the working directory; servers get a
@@ -52,13 +51,7 @@ class Server:
         return self.log_path.read_text(errors="replace")
 
     def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)  # graceful: runs the lifespan shutdown
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc, timeout)  # SIGINT, graceful: runs the lifespan shutdown
         return self.proc.returncode
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -29,7 +28,7 @@ import httpx
 import numpy as np
 from conftest import MISSING_MODEL, ROOT, Server
 
-from benchmarks.harness import wait_for
+from benchmarks.harness import stop_process, wait_for
 from clients.opcua.plant import PlantServer
 
 SHIPPED_MODEL = ROOT / "models" / "meta_filter.pt"
@@ -128,13 +127,7 @@ class BridgeProcess:
         return self.log_path.read_text(errors="replace")
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc, 30.0)
         return self.proc.returncode
 
 
