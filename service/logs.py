@@ -42,6 +42,13 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out, ensure_ascii=False)
 
 
+def stderr_handler(fmt: str = "text") -> logging.Handler:
+    """A stderr handler writing ``fmt`` lines: ``text`` (:data:`TEXT_FORMAT`) or ``json``."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(TEXT_FORMAT))
+    return handler
+
+
 def configured_elsewhere() -> bool:
     """Whether logging of ``evap.*`` was set up by someone else (a ``--log-config``, a host
     program, pytest): the root logger or ``evap`` has a handler, or ``evap`` a level."""
@@ -61,9 +68,8 @@ def configure(level: str = "info", fmt: str = "text") -> bool:
     evap = logging.getLogger("evap")
     for h in [h for h in evap.handlers if getattr(h, _MARK, False)]:
         evap.removeHandler(h)
-    handler = logging.StreamHandler(sys.stderr)
+    handler = stderr_handler(fmt)
     setattr(handler, _MARK, True)
-    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(TEXT_FORMAT))
     evap.addHandler(handler)
     evap.setLevel(level.upper())
     if fmt == "json":

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from service.cluster.zenoh_router import run
-from service.logs import TEXT_FORMAT, JsonFormatter
+from service.logs import stderr_handler
 from service.zenoh.config import RouterError, router_config
 
 DESCRIPTION = """\
@@ -59,10 +59,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonFormatter() if args.log_format == "json"
-                         else logging.Formatter(TEXT_FORMAT))
-    logging.basicConfig(level=args.log_level.upper(), handlers=[handler])
+    logging.basicConfig(level=args.log_level.upper(), handlers=[stderr_handler(args.log_format)])
     listen = [e.strip() for e in args.listen.split(",") if e.strip()]
     try:
         run(router_config(listen, args.config, allow_remote=args.allow_remote), listen)
