@@ -280,3 +280,41 @@ def test_a_stalled_subscriber_loses_only_samples_put_with_drop(cluster, congesti
     finally:
         for z in (replica, plant):
             z.close()
+
+
+def test_a_join_the_router_does_not_answer_is_refused(tmp_path):
+    """A router frozen (SIGSTOP) after the replica connected answers no liveliness get: the
+    replica cannot tell whether its id is free, so it refuses to join and declares nothing,
+    rather than count an unanswered get as "nobody is live"."""
+    import asyncio
+
+    import zenoh
+
+    from service.cluster.membership import GET_TRIES, ClusterError, Membership
+    from service.zenoh.config import client_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Proc([sys.executable, "-m", "service.router", "--listen", endpoint],
+                  tmp_path / "router.log")
+    session = None
+    try:
+        wait_for(lambda: any("listening on" in x.get("text", "") for x in router.lines),
+                 timeout=30, what="the router")
+        session = zenoh.open(client_config([endpoint]))
+        member = Membership(session, "frozen-out", get_timeout_s=0.2)
+        router.proc.send_signal(signal.SIGSTOP)
+        t0 = time.monotonic()
+        with pytest.raises(ClusterError, match="did not answer"):
+            asyncio.run(member.start())
+        waited = time.monotonic() - t0
+        assert waited >= 0.2 * (2 ** GET_TRIES - 1)  # every try ran to its timeout
+        assert member._token is None and member._queryable is None and member._sub is None
+        router.proc.send_signal(signal.SIGCONT)
+        # Answered again, the same replica joins: the refusal left nothing behind.
+        assert asyncio.run(member.start()).members == {"frozen-out"}
+        asyncio.run(member.close())
+    finally:
+        router.proc.send_signal(signal.SIGCONT)
+        if session is not None:
+            session.close()
+        router.stop()

@@ -10,7 +10,8 @@ owner is the rendezvous winner among the live replicas (:mod:`.ownership`).
 
 Start (:meth:`Membership.start`), in this order, so that no change is missed and none is
 applied twice: the subscriber; a liveliness get of ``evap/@replicas/*`` (the replicas live
-now; a reply for our own id means another process has it: refused, nothing declared);
+now; a reply for our own id means another process has it: refused, nothing declared; a
+get the router leaves unanswered is asked again, and after ``GET_TRIES`` refused too);
 the queryable ``evap/@replicas/<id>/sync``; then our token. ``start`` returns with every
 replica that answered the get in the view.
 
@@ -43,6 +44,7 @@ import asyncio
 import contextlib
 import hashlib
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -56,6 +58,10 @@ REPLICAS_PREFIX = "evap/@replicas/"
 REPLICAS_KEY = REPLICAS_PREFIX + "*"
 MAX_REPLICAS = 256  # tokens beyond this are ignored (and logged): the view stays bounded
 SYNC_TIMEOUT_S = 10.0  # a joiner that answers no sync query within this is counted anyway
+# The join's liveliness get is tried this many times, its timeout doubling from
+# ``get_timeout_s``: the router answers one in about a millisecond, so a get that runs into
+# its timeout went unanswered (a loaded router), and "no replies" then says nothing.
+GET_TRIES = 3
 
 
 class ClusterError(Exception):
@@ -165,7 +171,7 @@ class Membership:
         self._sub = self.session.liveliness().declare_subscriber(
             REPLICAS_KEY, self._on_token, history=True)
         try:
-            alive = await asyncio.to_thread(self._live_now)
+            alive = await self._live_at_join()
             if self._replica_id in alive or self._seen.get(self._replica_id):
                 raise DuplicateReplicaError(
                     f"replica id {self._replica_id!r} is already live (another process holds "
@@ -210,20 +216,43 @@ class Membership:
     async def resync(self) -> View:
         """After the link to the router came back: the replicas live now (a liveliness get)
         join the view, so that the view is whole before this replica owns by it again."""
-        alive = await asyncio.to_thread(self._live_now)
+        alive, answered = await asyncio.to_thread(self._live_now, self.get_timeout_s)
+        if not answered:
+            log.warning("the router did not answer the liveliness get within %.1f s: the view "
+                        "has the replicas that answered and those the subscriber sees",
+                        self.get_timeout_s)
         for rid in alive:
             self._apply(rid, True, sync=False)
         return self.view
 
-    def _live_now(self) -> set[str]:
-        """The ids whose tokens answer a liveliness get now (blocking: run off the loop)."""
+    async def _live_at_join(self) -> set[str]:
+        """The live ids from a get the router answered; :class:`ClusterError` if none was
+        answered in ``GET_TRIES`` tries (joining on no answer could take a live id)."""
+        timeout = self.get_timeout_s
+        for _ in range(GET_TRIES):
+            alive, answered = await asyncio.to_thread(self._live_now, timeout)
+            if answered:
+                return alive
+            log.warning("the router did not answer the liveliness get within %.1f s; asking "
+                        "again", timeout)
+            timeout *= 2
+        raise ClusterError(
+            f"the Zenoh router did not answer which replicas are live ({GET_TRIES} liveliness "
+            f"gets, the last waiting {timeout / 2:.0f} s): it is overloaded or stuck; check it "
+            "and start this replica again")
+
+    def _live_now(self, timeout: float) -> tuple[set[str], bool]:
+        """(the ids whose tokens answer a liveliness get now, whether the get ended before
+        its timeout, i.e. was answered whole). Blocking: run it off the loop."""
         alive = set()
-        for reply in self.session.liveliness().get(REPLICAS_KEY, timeout=self.get_timeout_s):
+        t0 = time.monotonic()
+        for reply in self.session.liveliness().get(REPLICAS_KEY, timeout=timeout):
             if reply.ok is not None:
                 rid = str(reply.ok.key_expr).removeprefix(REPLICAS_PREFIX)
                 if REPLICA_ID.fullmatch(rid):
                     alive.add(rid)
-        return alive
+        # A whole answer ends with the router's final reply, long before the timeout.
+        return alive, time.monotonic() - t0 < 0.9 * timeout
 
     # --- Zenoh thread -------------------------------------------------------------------
     def _on_token(self, sample: zenoh.Sample) -> None:
