@@ -15,10 +15,16 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
-import numpy as np
-import pytest
-import torch
+# One torch (OpenMP) thread in the test processes and every process they start: the tests
+# run in several processes on few cores, and OpenMP threads that spin-wait for work on a
+# busy core multiplied the suite's torch-heavy tests' CPU time by 3.5 (tests/test_meta_stream.py
+# and tests/test_state_core.py with -n 4: 203 CPU-s against 57). Before torch is imported.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from benchmarks.harness import free_port, stop_process, wait_for  # noqa: F401 (tests import them from here)
 
