@@ -20,6 +20,7 @@ import signal
 import time
 from collections import deque
 
+import httpx
 import numpy as np
 import pytest
 from asyncua import ua
@@ -206,6 +207,52 @@ def test_a_stalled_bridge_sends_missed_ticks_late_once(tmp_path, serve, plant):
     # not the one that arrived during the stall.
     assert sum(abs(w["source_time"] - held) < 5e-4 for w in writes) >= 7
     assert s["samples"] == s["answered"] == ks[-1] + 1 == session_k(svc.url, "opcua-ekf-0") + 1
+    # Each sample carried its tick's time, not the time it was sent: the late ticks are no
+    # gap at the service, and the last time is on the bridge's clock (whole multiples of
+    # period_s in Unix time).
+    gaps = httpx.get(f"{svc.url}/sessions/opcua-ekf-0", timeout=10.0).json()["gaps"]
+    assert gaps["count"] == 0 == gaps["periods_missed"], gaps
+    assert abs(gaps["t_last"] / 0.2 - round(gaps["t_last"] / 0.2)) < 1e-6
+    assert time.time() - 60 < gaps["t_last"] < time.time()
+
+
+def test_ticks_a_stalled_bridge_could_not_hold_are_a_gap_at_the_service(tmp_path, serve, plant):
+    """With ``buffer = 2`` a stall of 3 s (15 ticks of 0.2 s) drops all but the newest ticks
+    (counted ``dropped``); the next sample's time tells the service how long nothing came:
+    one gap of round(dt / Ts) - 1 of the evaporator's periods (Ts = 1 s)."""
+    svc = serve(EVAP_ZENOH="off")
+    path = _map(tmp_path, plant, svc.url, "ekf")
+    path.write_text(path.read_text().replace("period_s = 0.2", "period_s = 0.2\nbuffer = 2"))
+    bridge = start_bridge(path, tmp_path / "bridge.log")
+    try:
+        drive(plant, 2, plants=(0, 1))
+        bridge.proc.send_signal(signal.SIGSTOP)
+        try:
+            time.sleep(3.0)  # not a synchronisation: the stall itself
+        finally:
+            bridge.proc.send_signal(signal.SIGCONT)
+        drive(plant, 2, plants=(0, 1))
+        # As quiesce, with the ticks dropped from the full outbox among the samples.
+        for i in range(2):
+            plant.set_status(i, "P2", ua.StatusCodes.BadNoCommunication)
+        plant.advance()
+
+        def quiet(i):
+            s = plant.status(i)
+            return (s and s["state"] == "gap" and s["buffered"] == 0
+                    and s["answered"] == s["written"] == len(plant.estimates(i))
+                    == session_k(svc.url, f"opcua-ekf-{i}") + 1)
+
+        wait_for(lambda: all(quiet(i) for i in range(2)), 60, "the bridge to go quiet")
+    finally:
+        assert bridge.stop() == 0, bridge.log()
+    for i in range(2):
+        s = plant.status(i)
+        assert s["dropped"] >= 10 and s["unanswered"] == s["refused"] == 0, s
+        dt = (s["dropped"] + 1) * 0.2  # from the last tick before the drop to the next one
+        gaps = httpx.get(f"{svc.url}/sessions/opcua-ekf-{i}", timeout=10.0).json()["gaps"]
+        assert gaps["count"] == 1, (gaps, s)
+        assert gaps["periods_missed"] == round(dt / 1.0) - 1, (gaps, s)
 
 
 def test_an_answer_is_written_as_one_standard_deviation_and_a_band(tmp_path):
@@ -218,7 +265,7 @@ def test_an_answer_is_written_as_one_standard_deviation_and_a_band(tmp_path):
                             "x_std": nodes("_std"), "x_band95": nodes("_band95"),
                             "k": "ns=2;s=Q.k"}]}, tmp_path / "map.toml")
     runner = PlantRunner(cfg.plants[0], None, cfg, None, deque(), ServiceHealth())
-    pending = Pending(0, 0.0, Sample((3.0, 3.0), (6.1, 6.4), 1000.0))
+    pending = Pending(0, 0.0, Sample((3.0, 3.0), (6.1, 6.4), 1000.0), 1000.0)
     x_hat, x_std = [12.0, 12.5, 1.6, 1.4], [0.08, 0.09, 0.2, 0.25]
     asyncio.run(runner.on_answers([Answer(pending, 0, x_hat, x_std, None),
                                    Answer(pending, 1, x_hat[:2], x_std[:2], None)]))

@@ -98,7 +98,7 @@ class PlantRunner:
             log.info("plant %s: sampling again at tick %d", self.plant.session, n)
         self.last_gap = None
         c.samples += 1
-        self.session.enqueue(Pending(n, t_mono, got))
+        self.session.enqueue(Pending(n, t_mono, got, t_wall))
 
     async def on_answers(self, answers: list[Answer]) -> None:
         for a in answers:

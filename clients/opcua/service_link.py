@@ -39,6 +39,13 @@ class Pending:
     tick: int
     t_tick: float  # the tick's scheduled time (monotonic [s])
     sample: Sample
+    t: float  # the same time in Unix [s]: the sample's `t` at the service (gaps counted there)
+
+
+def sample_body(p: Pending) -> dict:
+    """A tick's sample as the service reads it (SPEC 5): u, y and the tick's time ``t``, so
+    that the service counts the ticks that sent nothing (gaps, a stalled bridge) as gaps."""
+    return {"u": list(p.sample.u), "y": list(p.sample.y), "t": p.t}
 
 
 @dataclass(slots=True)
@@ -167,7 +174,7 @@ class PlantSession(Outbox):
         n = 1 if self._single else min(len(self.outbox), self._batch_limit)
         batch = [self.outbox.popleft() for _ in range(n)]
         self._inflight = batch
-        body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
+        body = [sample_body(p) for p in batch]
         content = json.dumps(body[0] if n == 1 else {"samples": body}, allow_nan=False)
         try:
             r = await self._request("POST", f"/sessions/{self.remote_id}/samples", content)

@@ -53,6 +53,7 @@ from clients.opcua.service_link import (
     SessionCounters,
     answer_from,
     class_fields,
+    sample_body,
 )
 from service.zenoh.config import client_config, from_file
 
@@ -179,7 +180,7 @@ class ZenohPlantSession(Outbox):
     async def _publish_next(self) -> None:
         n = min(len(self.outbox), self.cfg.max_batch)
         batch = [self.outbox.popleft() for _ in range(n)]
-        body = [{"u": list(p.sample.u), "y": list(p.sample.y)} for p in batch]
+        body = [sample_body(p) for p in batch]
         message = body[0] if n == 1 else {"samples": body}
         message.update(class_fields(self.plant))  # a session the service creates: its class
         if self.plant.backend and not self._backend_named:  # and, once, its backend
