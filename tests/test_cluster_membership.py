@@ -104,6 +104,18 @@ def cluster(tmp_path_factory):
     router.stop()
 
 
+def live_at_router(endpoint: str) -> set[str]:
+    """The replica ids whose tokens the router answers a liveliness get with, now."""
+    import zenoh
+
+    from service.cluster.membership import REPLICAS_KEY, REPLICAS_PREFIX
+    from service.zenoh.config import client_config
+
+    with zenoh.open(client_config([endpoint])) as z:
+        return {str(r.ok.key_expr).removeprefix(REPLICAS_PREFIX)
+                for r in z.liveliness().get(REPLICAS_KEY, timeout=5.0) if r.ok is not None}
+
+
 def converge(members: list[Proc], ids: set[str], timeout: float = 30.0) -> None:
     wait_for(lambda: all(m.has_view(ids) for m in members), timeout=timeout,
              what=f"every member to see {sorted(ids)}")
@@ -169,8 +181,15 @@ def test_sigterm_withdraws_the_token_at_once(cluster):
 def test_a_duplicate_replica_id_is_refused(cluster):
     a = cluster("dup")
     converge([a], {"dup"})
+    # The first one's token is at the router (it prints its view once it declared it, which
+    # the router learns a moment later): the twin starts after, not at the same instant.
+    wait_for(lambda: "dup" in live_at_router(cluster.endpoint), timeout=30,
+             what="the router to hold the token of 'dup'")
     twin = cluster("dup")
-    assert twin.proc.wait(30) == 2
+    try:
+        assert twin.proc.wait(30) == 2
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"the twin did not exit: {twin.lines}\n{twin.stderr()}") from None
     twin.stop()
     (refusal,) = [x["error"] for x in twin.lines if "error" in x]
     assert "'dup' is already live" in refusal and "EVAP_REPLICA_ID" in refusal
