@@ -36,7 +36,6 @@ import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -47,6 +46,20 @@ NAME_RE = re.compile(r"[a-z][a-z0-9_]*")
 
 class PlantClassError(ValueError):
     """A declaration that cannot be used; the message names the class and the field."""
+
+
+class Params:
+    """The parameters ``p`` that f and h read by name (a class of its own per plant class,
+    :meth:`PlantClass.named`)."""
+
+    __slots__ = ()
+    _names: tuple[str, ...] = ()
+
+    def values(self) -> list:
+        return [getattr(self, n) for n in self._names]
+
+    def __repr__(self) -> str:
+        return "Params(" + ", ".join(f"{n}={getattr(self, n)!r}" for n in self._names) + ")"
 
 
 @dataclass(frozen=True)
@@ -256,35 +269,65 @@ class PlantClass:
         return tuple(p.spread for p in self.params)
 
     # -- the equations -----------------------------------------------------------------------
-    def named(self, p: Sequence) -> SimpleNamespace:
-        """Parameter components in ``param_names`` order -> the ``p`` that f and h read."""
-        return SimpleNamespace(**dict(zip(self.param_names, p, strict=True)))
+    def named(self, p: Sequence) -> Params:
+        """Parameter components in ``param_names`` order -> the ``p`` that f and h read
+        (``p.name``; ``p.values()`` in that order)."""
+        return self._params_type(*p)
+
+    @functools.cached_property
+    def _params_type(self) -> type:
+        """A class with one slot per parameter: ``p.name`` in f is then the interpreter's
+        fast slot read, not a dictionary lookup (a simulation's f reads them at every step:
+        27 reads in the evaporator's)."""
+        names = self.param_names
+
+        def init(obj, *values):
+            if len(values) != len(names):
+                raise ValueError(f"{self.name}: {len(values)} parameter components, the class "
+                                 f"has {len(names)} ({', '.join(names)})")
+            for name, v in zip(names, values, strict=True):
+                object.__setattr__(obj, name, v)
+
+        return type("Params", (Params,), {"__slots__": names, "__init__": init,
+                                          "_names": names})
 
     def rhs(self, x, u, p, m=None) -> tuple:
         """dx/dt = f(x, u, p): ``p`` in ``param_names`` order (or named); ``m`` the math
         namespace (default: the one that suits the values, :func:`mathns.for_values`)."""
-        p = p if isinstance(p, SimpleNamespace) else self.named(p)
-        return tuple(self.f(x, u, p, m or mathns.for_values(x, u, list(vars(p).values()))))
+        p = p if isinstance(p, Params) else self.named(p)
+        return tuple(self.f(x, u, p, m or mathns.for_values(x, u, p.values())))
 
     def output(self, x, u, p, m=None) -> tuple:
         """y = h(x, u, p) (noiseless), as :meth:`rhs`."""
-        p = p if isinstance(p, SimpleNamespace) else self.named(p)
-        return tuple(self.h(x, u, p, m or mathns.for_values(x, u, list(vars(p).values()))))
+        p = p if isinstance(p, Params) else self.named(p)
+        return tuple(self.h(x, u, p, m or mathns.for_values(x, u, p.values())))
 
     def rk4(self, x, u, p, m=None, Ts: float | None = None) -> tuple:
         """x[k+1] without noise: ``rk4_steps`` classical RK4 steps over ``Ts`` (the class's
         by default), ``u`` held constant."""
-        p = p if isinstance(p, SimpleNamespace) else self.named(p)
-        m = m or mathns.for_values(x, u, list(vars(p).values()))
-        dt = (self.Ts if Ts is None else Ts) / self.rk4_steps
-        for _ in range(self.rk4_steps):
-            k1 = self.f(x, u, p, m)
-            k2 = self.f([xi + 0.5 * dt * ki for xi, ki in zip(x, k1, strict=True)], u, p, m)
-            k3 = self.f([xi + 0.5 * dt * ki for xi, ki in zip(x, k2, strict=True)], u, p, m)
-            k4 = self.f([xi + dt * ki for xi, ki in zip(x, k3, strict=True)], u, p, m)
-            x = tuple(xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d)
-                      for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True))
-        return tuple(x)
+        p = p if isinstance(p, Params) else self.named(p)
+        m = m or mathns.for_values(x, u, p.values())
+        return self.stepper(p, m, Ts)(x, u)
+
+    def stepper(self, p, m, Ts: float | None = None) -> Callable[[Sequence, Sequence], tuple]:
+        """``step(x, u)``: :meth:`rk4` for fixed parameters ``p`` and namespace ``m``, the work
+        of each call but the arithmetic done once (a simulator's loop calls it per sample).
+        The same operations in the same order as the RK4 formula: bit-identical results."""
+        p = p if isinstance(p, Params) else self.named(p)
+        f, n_steps = self.f, self.rk4_steps
+        dt = (self.Ts if Ts is None else Ts) / n_steps
+        half, sixth = 0.5 * dt, dt / 6.0  # Python evaluates 0.5 * dt * k as (0.5 * dt) * k
+
+        def step(x, u) -> tuple:
+            for _ in range(n_steps):
+                k1 = f(x, u, p, m)
+                k2 = f([xi + half * ki for xi, ki in zip(x, k1, strict=True)], u, p, m)
+                k3 = f([xi + half * ki for xi, ki in zip(x, k2, strict=True)], u, p, m)
+                k4 = f([xi + dt * ki for xi, ki in zip(x, k3, strict=True)], u, p, m)
+                x = [xi + sixth * (a + 2.0 * b + 2.0 * c + d)
+                     for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)]
+            return tuple(x)
+        return step
 
     def param_vector(self, params: Mapping | None = None) -> np.ndarray:
         """The parameter vector: nominal values overridden by ``params`` (by name).

@@ -242,15 +242,17 @@ def simulate(params: torch.Tensor, x0: torch.Tensor, u: torch.Tensor,
     on_cpu = x0.device.type == "cpu"
     conv = (lambda t: t.detach().numpy()) if on_cpu else (lambda t: t)
     m = mathns.NUMPY if on_cpu else mathns.TORCH
-    p = pc.named([conv(pi) for pi in params.unbind(-1)])
-    uk = [conv(u[..., j].T.contiguous()) for j in range(pc.nu)]  # nu x (T, B)
-    wt = None if w is None else conv(w.permute(2, 1, 0).contiguous())  # (nx, T, B)
+    # Each parameter's components contiguous (a row of params.T): numpy is faster on them
+    # than on strided columns of params.
+    step = pc.stepper(pc.named(list(conv(params.T.contiguous()))), m, Ts)
+    uk = conv(u.permute(1, 2, 0).contiguous())  # (T, nu, B): uk[k] is sample k's inputs
+    wt = None if w is None else conv(w.permute(1, 2, 0).contiguous())  # (T, nx, B)
     x = tuple(conv(x0[:, i]) for i in range(pc.nx))
     xs = [x]
     for k in range(T - 1):
-        x = pc.rk4(x, tuple(uj[k] for uj in uk), p, m, Ts)
+        x = step(x, uk[k])
         if wt is not None:
-            x = tuple(xi + wt[i, k] for i, xi in enumerate(x))
+            x = tuple([xi + wi for xi, wi in zip(x, wt[k], strict=True)])
         xs.append(x)
     if on_cpu:
         return torch.from_numpy(np.stack([np.stack(xi, axis=-1) for xi in xs], axis=1))
