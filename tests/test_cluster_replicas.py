@@ -601,8 +601,7 @@ def test_sigkill_restores_reports_and_a_restart_rebalances(cluster, sessions):
         stop_all(servers)
 
 
-@pytest.mark.skipif(not os.environ.get("EVAP_CLUSTER_STRESS"),
-                    reason="a stress test, on demand: EVAP_CLUSTER_STRESS=1")
+@pytest.mark.slow
 def test_joins_and_leaves_while_streaming_fast_lose_no_sample(cluster, sessions):
     """r2 joins r1 and r3 and leaves again (SIGINT), five times each, while 96 sessions stream
     at 40 rounds a second (twice the rate above: the replicas fall behind, as on a loaded
