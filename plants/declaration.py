@@ -55,8 +55,8 @@ class Params:
     __slots__ = ()
     _names: tuple[str, ...] = ()
 
-    def values(self) -> list:
-        return [getattr(self, n) for n in self._names]
+    def __iter__(self):  # the values in order (no method name a parameter could take)
+        return (getattr(self, n) for n in self._names)
 
     def __repr__(self) -> str:
         return "Params(" + ", ".join(f"{n}={getattr(self, n)!r}" for n in self._names) + ")"
@@ -271,7 +271,7 @@ class PlantClass:
     # -- the equations -----------------------------------------------------------------------
     def named(self, p: Sequence) -> Params:
         """Parameter components in ``param_names`` order -> the ``p`` that f and h read
-        (``p.name``; ``p.values()`` in that order)."""
+        (``p.name``; ``list(p)`` the values in that order)."""
         return self._params_type(*p)
 
     @functools.cached_property
@@ -295,18 +295,18 @@ class PlantClass:
         """dx/dt = f(x, u, p): ``p`` in ``param_names`` order (or named); ``m`` the math
         namespace (default: the one that suits the values, :func:`mathns.for_values`)."""
         p = p if isinstance(p, Params) else self.named(p)
-        return tuple(self.f(x, u, p, m or mathns.for_values(x, u, p.values())))
+        return tuple(self.f(x, u, p, m or mathns.for_values(x, u, list(p))))
 
     def output(self, x, u, p, m=None) -> tuple:
         """y = h(x, u, p) (noiseless), as :meth:`rhs`."""
         p = p if isinstance(p, Params) else self.named(p)
-        return tuple(self.h(x, u, p, m or mathns.for_values(x, u, p.values())))
+        return tuple(self.h(x, u, p, m or mathns.for_values(x, u, list(p))))
 
     def rk4(self, x, u, p, m=None, Ts: float | None = None) -> tuple:
         """x[k+1] without noise: ``rk4_steps`` classical RK4 steps over ``Ts`` (the class's
         by default), ``u`` held constant."""
         p = p if isinstance(p, Params) else self.named(p)
-        m = m or mathns.for_values(x, u, p.values())
+        m = m or mathns.for_values(x, u, list(p))
         return self.stepper(p, m, Ts)(x, u)
 
     def stepper(self, p, m, Ts: float | None = None) -> Callable[[Sequence, Sequence], tuple]:
