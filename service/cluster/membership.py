@@ -238,7 +238,7 @@ class Membership:
             timeout *= 2
         raise ClusterError(
             f"the Zenoh router did not answer which replicas are live ({GET_TRIES} liveliness "
-            f"gets, the last waiting {timeout / 2:.0f} s): it is overloaded or stuck; check it "
+            f"gets, the last waiting {timeout / 2:g} s): it is overloaded or stuck; check it "
             "and start this replica again")
 
     def _live_now(self, timeout: float) -> tuple[set[str], bool]:
