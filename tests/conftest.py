@@ -20,6 +20,15 @@ from pathlib import Path
 # busy core multiplied the suite's torch-heavy tests' CPU time by 3.5 (tests/test_meta_stream.py
 # and tests/test_state_core.py with -n 4: 203 CPU-s against 57). Before torch is imported.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# The CA certificates from the system's hashed directory, read when a TLS peer is verified,
+# rather than from a bundle file parsed whole by every httpx client: httpx builds an SSL
+# context per client (its top-level functions are one each), and with SSL_CERT_FILE that
+# took 27 ms of CPU. The polls for a server's start alone made dozens (13 in a 1 s start,
+# 47 in a 3.6 s one): a third of the start's CPU. The same certificates either way (Debian's
+# ca-certificates writes both); none of the tests' peers uses TLS.
+if os.path.isdir("/etc/ssl/certs"):
+    os.environ.pop("SSL_CERT_FILE", None)
+    os.environ["SSL_CERT_DIR"] = "/etc/ssl/certs"
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
