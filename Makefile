@@ -4,10 +4,14 @@ PORT ?= 8000
 
 .PHONY: test run lint report reference reference-rest reference-ekf clean
 
+# The environment is installed by uv where uv can be had: on a fresh machine it takes about
+# half pip's time (it fetches, unpacks and byte-compiles in parallel), from the package
+# sources pip is configured with (.ci/uv-args), the same versions. pip where uv fails.
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q uv && $(VENV)/bin/uv pip install -q --python $(PY) \
+		--compile-bytecode $$($(PY) .ci/uv-args) -e '.[dev]' \
+	|| { $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e '.[dev]'; }
 	touch $@
 
 # The tests run in parallel processes (pytest-xdist; each takes free ports and temporary
