@@ -4,6 +4,7 @@ killed and stopped with real signals. A short lease (LEASE_MS) comes from Zenoh 
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import signal
@@ -199,6 +200,53 @@ def test_a_duplicate_replica_id_is_refused(cluster):
     converge([a, other], {"dup", "other"})
     a.stop()
     other.stop()
+
+
+def test_every_join_reads_the_live_replicas_at_the_router(cluster):
+    """The join's reading of the live replicas, repeated on fresh client sessions of this
+    process while a member process holds the token of 'held', on a machine kept busy (one
+    busy loop per core: a replica's host under load): each newcomer's first view (what
+    ``start`` returns) has 'held' in it, and each twin of 'held' is refused and declares
+    nothing. With the subscriber declared with history (``membership.GET_NOTE``), newcomers
+    3 and 4 of this test started without 'held', and in the suite a twin joined."""
+    from service.cluster.membership import DuplicateReplicaError, Membership, open_client
+    from service.zenoh.config import client_config
+
+    holder = cluster("held")
+    converge([holder], {"held"})
+    wait_for(lambda: "held" in live_at_router(cluster.endpoint), timeout=30,
+             what="the router to hold the token of 'held'")
+
+    def join(rid: str) -> set[str] | None:
+        """The first view of a replica ``rid`` on a fresh session; None if refused."""
+        async def start_and_close(session) -> set[str] | None:
+            m = Membership(session, rid)
+            try:
+                view = await m.start()
+            except DuplicateReplicaError:
+                return None
+            await m.close()
+            return set(view.members)
+
+        session = open_client(client_config([cluster.endpoint]), [cluster.endpoint])
+        try:
+            return asyncio.run(start_and_close(session))
+        finally:
+            session.close()
+
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(os.cpu_count() or 1)]
+    try:
+        first_views = [join(f"new{i}") for i in range(20)]
+        twins = [join("held") for _ in range(20)]
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
+    assert first_views == [{"held", f"new{i}"} for i in range(20)], first_views
+    assert twins == [None] * 20, twins
+    assert live_at_router(cluster.endpoint) == {"held"}
+    holder.stop()
 
 
 def test_an_unreachable_router_is_refused(cluster):

@@ -1,9 +1,9 @@
 """The live replicas, as one replica sees them: Zenoh liveliness behind a router (SPEC 9).
 
 Each replica declares the liveliness token ``evap/@replicas/<id>`` and watches
-``evap/@replicas/*`` with a liveliness subscriber (with history). The router withdraws a
-token when its replica closes its session (SIGTERM: at once), when the link drops (SIGKILL:
-the kernel closes the socket) or when the replica's lease lapses (it froze). The set of
+``evap/@replicas/*`` with a liveliness subscriber (no history, ``GET_NOTE``). The router
+withdraws a token when its replica closes its session (SIGTERM: at once), when the link drops
+(SIGKILL: the kernel closes the socket) or when the replica's lease lapses (it froze). The set of
 live ids is the :class:`View`; its ``epoch`` grows by one on every change.
 :class:`Membership` answers :class:`service.core.placement.Placement` from the view: a session's
 owner is the rendezvous winner among the live replicas (:mod:`.ownership`).
@@ -62,6 +62,13 @@ SYNC_TIMEOUT_S = 10.0  # a joiner that answers no sync query within this is coun
 # ``get_timeout_s``: the router answers one in about a millisecond, so a get that runs into
 # its timeout went unanswered (a loaded router), and "no replies" then says nothing.
 GET_TRIES = 3
+# GET_NOTE. The subscribers of replica and owner tokens are declared without history; the
+# tokens live at the start come from a liveliness get alone. In a client session with a
+# liveliness subscriber *with* history on the same keys, Zenoh (1.10) answers a liveliness
+# get from the session itself, at once, before the history arrived: often empty. On a busy
+# machine the history then came too late for the join's check, and a twin of a live replica
+# joined (tests/test_cluster_membership.py, every_join_reads_the_live_replicas_at_the_router).
+# The subscriber is declared first, so that no change after the get is missed.
 
 
 class ClusterError(Exception):
@@ -168,8 +175,8 @@ class Membership:
         if not self.session.info.routers_zid():
             raise ClusterError("the Zenoh session is not connected to a router: run replicas "
                                "with EVAP_ZENOH_MODE=client and EVAP_ZENOH_CONNECT=<router>")
-        self._sub = self.session.liveliness().declare_subscriber(
-            REPLICAS_KEY, self._on_token, history=True)
+        # No history: the get below reads the tokens live now (GET_NOTE).
+        self._sub = self.session.liveliness().declare_subscriber(REPLICAS_KEY, self._on_token)
         try:
             alive = await self._live_at_join()
             if self._replica_id in alive or self._seen.get(self._replica_id):
