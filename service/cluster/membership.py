@@ -62,13 +62,15 @@ SYNC_TIMEOUT_S = 10.0  # a joiner that answers no sync query within this is coun
 # ``get_timeout_s``: the router answers one in about a millisecond, so a get that runs into
 # its timeout went unanswered (a loaded router), and "no replies" then says nothing.
 GET_TRIES = 3
-# GET_NOTE. The subscribers of replica and owner tokens are declared without history; the
-# tokens live at the start come from a liveliness get alone. In a client session with a
-# liveliness subscriber *with* history on the same keys, Zenoh (1.10) answers a liveliness
-# get from the session itself, at once, before the history arrived: often empty. On a busy
-# machine the history then came too late for the join's check, and a twin of a live replica
-# joined (tests/test_cluster_membership.py, every_join_reads_the_live_replicas_at_the_router).
-# The subscriber is declared first, so that no change after the get is missed.
+# GET_NOTE. The subscriber of replica tokens is declared without history; the replicas live
+# at the start come from a liveliness get alone. In a client session with a liveliness
+# subscriber *with* history on the same keys, Zenoh (1.10) answers a liveliness get from the
+# session itself, at once, before the history arrived: often empty. On a busy machine the
+# history then came too late for the join's check, and a twin of a live replica joined
+# (tests/test_cluster_membership.py, every_join_reads_the_live_replicas_at_the_router). The
+# subscriber is declared first, so that no change after the get is missed. (The owner
+# tokens' subscriber keeps its history: there the get's answer is not final, and the history
+# completes it; service/cluster/owners.py.)
 
 
 class ClusterError(Exception):

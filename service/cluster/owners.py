@@ -49,14 +49,14 @@ class OwnerTokens:
         return self.seen.get(sid, set()) - {self.replica_id}
 
     async def watch(self) -> None:
-        """Subscribe to every owner token's changes; :meth:`read_now` reads those live now.
-        Without history: with it, Zenoh answers the get from this session, before the
-        history arrived (``service.cluster.membership.GET_NOTE``)."""
+        """Subscribe to every owner token (with its history)."""
         self._loop = asyncio.get_running_loop()
-        self._sub = self.z.liveliness().declare_subscriber(OWNERS_KEY, self._on_token)
+        self._sub = self.z.liveliness().declare_subscriber(OWNERS_KEY, self._on_token,
+                                                           history=True)
 
     async def read_now(self) -> None:
-        """The owner tokens alive now, read with a liveliness get (answered by the router)."""
+        """The owner tokens alive now, read with a liveliness get: the subscriber's history
+        arrives when it arrives, a get answers once every router has."""
         for sid, rid in await asyncio.to_thread(self._owners_now):
             self.seen.setdefault(sid, set()).add(rid)
 
