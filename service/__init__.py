@@ -4,4 +4,4 @@
 equal); the OpenAPI document and the first log line report it.
 """
 
-__version__ = "0.3.1"
+__version__ = "0.3.2"
