@@ -22,10 +22,11 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 # The CA certificates from the system's hashed directory, read when a TLS peer is verified,
 # rather than from a bundle file parsed whole by every httpx client: httpx builds an SSL
-# context per client (its top-level functions are one each), and with SSL_CERT_FILE that
-# took 27 ms of CPU. The polls for a server's start alone made dozens (13 in a 1 s start,
-# 47 in a 3.6 s one): a third of the start's CPU. The same certificates either way (Debian's
-# ca-certificates writes both); none of the tests' peers uses TLS.
+# context per client (its top-level functions are one each), and the polls that wait for a
+# server's start make dozens. `python -m benchmarks.http_client_cost`: 29 ms of CPU a client
+# with the bundle, 0.8 ms without; 0.68 CPU-s spent waiting for an EKF server's start, 0.06
+# without. The same certificates either way (Debian's ca-certificates writes both); none of
+# the tests' peers uses TLS.
 if os.path.isdir("/etc/ssl/certs"):
     os.environ.pop("SSL_CERT_FILE", None)
     os.environ["SSL_CERT_DIR"] = "/etc/ssl/certs"
