@@ -208,7 +208,8 @@ def test_every_join_reads_the_live_replicas_at_the_router(cluster):
     busy loop per core: a replica's host under load): each newcomer's first view (what
     ``start`` returns) has 'held' in it, and each twin of 'held' is refused and declares
     nothing. With the subscriber declared with history (``membership.GET_NOTE``), newcomers
-    3 and 4 of this test started without 'held', and in the suite a twin joined."""
+    3 and 4 of this test (then without its busy loops, two others beside it) started without
+    'held', and in the suite a twin joined."""
     from service.cluster.membership import DuplicateReplicaError, Membership, open_client
     from service.zenoh.config import client_config
 

@@ -254,7 +254,7 @@ def simulate(params: torch.Tensor, x0: torch.Tensor, u: torch.Tensor,
         if wt is not None:
             x = tuple([xi + wi for xi, wi in zip(x, wt[k], strict=True)])
         xs.append(x)
-    if on_cpu:  # one copy of (T, nx, B) into (B, T, nx): a stack per sample cost 10 %
+    if on_cpu:  # one copy of (T, nx, B) into (B, T, nx), not a stack per sample
         return torch.from_numpy(np.ascontiguousarray(np.asarray(xs).transpose(2, 0, 1)))
     return torch.stack([torch.stack(xi, dim=-1) for xi in xs], dim=1)
 
