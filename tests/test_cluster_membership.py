@@ -354,8 +354,6 @@ def test_a_join_the_router_does_not_answer_is_refused(tmp_path):
     """A router frozen (SIGSTOP) after the replica connected answers no liveliness get: the
     replica cannot tell whether its id is free, so it refuses to join and declares nothing,
     rather than count an unanswered get as "nobody is live"."""
-    import asyncio
-
     import zenoh
 
     from service.cluster.membership import GET_TRIES, ClusterError, Membership
